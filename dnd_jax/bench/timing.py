@@ -77,6 +77,7 @@ class BenchConfig:
     model: bool = True                # time the networks and infer (guarded: may be skipped)
     breakdown: bool = True            # time one step's parts apart (MJX quantities, the QP)
     model_grad: bool = True           # fwd+bwd of the whole model window (its compile is the slowest)
+    grad: bool = True                 # fwd+bwd of the rollout (batch 1 and grad_batch_sizes)
     config: str = "small"             # network config: "small" (CPU) or "paper" (GPU)
     seed: int = 0
 
@@ -366,9 +367,12 @@ def batched(fn, grad: bool):
     return lambda body, inputs, state: g(inputs, body, state)
 
 
-def bench_rollout(bcfg: BenchConfig, mj_model, window) -> tuple[dict, dict]:
-    """Our rollout at ``bcfg.dtype``: batch-1 latency and the batched sweep, fwd and fwd+bwd,
-    with and (for the bare-loop peers) without the QP at batch 1.
+def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
+                  ) -> tuple[dict, dict]:
+    """Our rollout at ``bcfg.dtype``: batch-1 latency and the batched sweep, forward first
+    (with and, for the bare-loop peers, without the QP at batch 1), then fwd+bwd when
+    ``bcfg.grad`` (its compiles are the slowest, so the forward figures are handed to
+    ``save(partial)`` before it starts).
 
     Returns (figures, {"qp": ..., "no_qp": ...} the compiled batch-1 forward executables, for
     the peers' checks to reuse)."""
@@ -378,11 +382,9 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window) -> tuple[dict, dict]:
         body = B.load(dtype=dtype)
         inputs, init = to_device(window[0], dtype), to_device(window[1], dtype)
         cfg = bcfg.rollout_config()
-        grad_one = rollout_grad_fn(cfg)
         fwd1, exe = measure(rollout_fn(cfg), (body, inputs, init), bcfg)
         executables = {"qp" if bcfg.qp else "no_qp": exe}
-        bwd1, _ = measure(grad_one, (body, inputs, init), bcfg)
-        out["batch1"] = {"fwd": fwd1, "fwd_bwd": bwd1}
+        out["batch1"] = {"fwd": fwd1}
         if bcfg.qp:  # the bare MuJoCo C / torch loops compare with this
             fig, executables["no_qp"] = measure(rollout_fn(bcfg.rollout_config(qp=False)),
                                                 (body, inputs, init), bcfg)
@@ -399,9 +401,17 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window) -> tuple[dict, dict]:
         out["batched"] = {
             "fwd": sweep(lambda b: batched(rollout_fn(cfg), False), args, bcfg.batch_sizes, bcfg,
                          bcfg.T, batch1=fwd1),
-            "fwd_bwd": sweep(lambda b: batched(rollout_fn(cfg), True), args,
-                             bcfg.grad_batch_sizes or bcfg.batch_sizes, bcfg, bcfg.T, batch1=bwd1),
         }
+        if save is not None:
+            save(out)
+        if bcfg.grad:
+            bwd1, _ = measure(rollout_grad_fn(cfg), (body, inputs, init), bcfg)
+            out["batch1"]["fwd_bwd"] = bwd1
+            out["batched"]["fwd_bwd"] = sweep(lambda b: batched(rollout_fn(cfg), True), args,
+                                              bcfg.grad_batch_sizes or bcfg.batch_sizes, bcfg,
+                                              bcfg.T, batch1=bwd1)
+        else:
+            out["batch1"]["fwd_bwd"] = out["batched"]["fwd_bwd"] = {"skipped": "not requested (grad=False)"}
         cache.clear()
     return out, executables
 
@@ -763,7 +773,8 @@ def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
     log("one-step cost (XLA estimate)")
     result["one_step_cost"] = one_step_cost(bcfg)
     log(f"our rollout ({bcfg.dtype}): batch 1 and batched, fwd and fwd+bwd")
-    result["rollout"], executables = bench_rollout(bcfg, mj_model, window)
+    result["rollout"], executables = bench_rollout(
+        bcfg, mj_model, window, save=lambda part: save({**result, "rollout": part}))
     save(result)
     if bcfg.breakdown:
         log("one step's parts: MJX quantities, the contact QP")
@@ -805,6 +816,9 @@ def format_table(res: dict) -> str:
              "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s}"]
     for key, label in (("fwd", "fwd (dynamics + QP)"), ("fwd_bwd", "fwd+bwd")):
         f = ro["batch1"][key]
+        if "skipped" in f:
+            lines.append(f"  {label:32s} {f['skipped']}")
+            continue
         lines.append(f"  {label:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
     if "batch1_no_qp" in ro:
         f = ro["batch1_no_qp"]["fwd"]
@@ -814,7 +828,11 @@ def format_table(res: dict) -> str:
     lines += ["", f"{'rollout, batched':20s} {'B':>6s} {'compile s':>9s} {'ms/call':>10s} {'ms/window':>10s} "
               f"{'windows/s':>10s} {'frames/s':>11s}"]
     for key in ("fwd", "fwd_bwd"):
-        for r in ro["batched"][key]:
+        rows = ro["batched"][key]
+        for r in ([rows] if isinstance(rows, dict) else rows):
+            if "skipped" in r:
+                lines.append(f"  {key:18s} {r['skipped']}")
+                continue
             if "stopped" in r:
                 lines.append(f"  {key:18s} stopped: {r['stopped']}")
                 continue
