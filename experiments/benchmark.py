@@ -40,6 +40,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dtype", choices=tuple(timing.DTYPES), default=None, help=f"timed dtype ({d.dtype})")
     p.add_argument("--T", type=int, default=None, help=f"frames per window ({d.T})")
     p.add_argument("--batch-sizes", type=_ints, default=None, help="batched sizes tried in turn")
+    p.add_argument("--model-batch-sizes", type=_ints, default=None,
+                   help="batched sizes for the networks and the whole model")
     p.add_argument("--grad-batch-sizes", type=_ints, default=None, help="the same for fwd+bwd")
     p.add_argument("--max-call-s", type=float, default=None, help=f"stop growing a batch past this ({d.max_call_s})")
     p.add_argument("--repeats", type=int, default=None, help=f"timed calls per figure at most ({d.repeats})")
@@ -59,6 +61,7 @@ def bench_config(args: argparse.Namespace) -> timing.BenchConfig:
     base = timing.BenchConfig.quick() if args.quick else timing.BenchConfig()
     changes = {k: v for k, v in dict(config=args.config, dtype=args.dtype, T=args.T,
                                      batch_sizes=args.batch_sizes, grad_batch_sizes=args.grad_batch_sizes,
+                                     model_batch_sizes=args.model_batch_sizes,
                                      max_call_s=args.max_call_s, repeats=args.repeats,
                                      budget_s=args.budget_s, peers=args.peers).items() if v is not None}
     if args.no_model:

@@ -78,6 +78,7 @@ class BenchConfig:
     breakdown: bool = True            # time one step's parts apart (MJX quantities, the QP)
     model_grad: bool = True           # fwd+bwd of the whole model window (its compile is the slowest)
     grad: bool = True                 # fwd+bwd of the rollout (batch 1 and grad_batch_sizes)
+    model_batch_sizes: tuple = (1, 8, 64, 256)  # windows per call for the networks and the whole model
     config: str = "small"             # network config: "small" (CPU) or "paper" (GPU)
     seed: int = 0
 
@@ -89,7 +90,7 @@ class BenchConfig:
             raise ValueError(f"config: expected one of {CONFIGS}, got {self.config!r}")
         if not isinstance(self.T, int) or self.T < 2:
             raise ValueError(f"T: expected an int ≥ 2, got {self.T!r}")
-        for name in ("batch_sizes",) + (("grad_batch_sizes",) if self.grad_batch_sizes else ()):
+        for name in ("batch_sizes", "model_batch_sizes") + (("grad_batch_sizes",) if self.grad_batch_sizes else ()):
             v = getattr(self, name)
             if not v or any(not isinstance(b, int) or b < 1 for b in v):
                 raise ValueError(f"{name}: expected a non-empty tuple of positive ints, got {v!r}")
@@ -108,7 +109,7 @@ class BenchConfig:
         """Tiny and fast, for tests: T = 4, float64 throughout (the checks share our compiled
         functions), batch sizes (1, 2) forward and 1 for fwd+bwd (its compile is the slowest),
         three repeats."""
-        base = dict(T=4, dtype="float64", batch_sizes=(1, 2), grad_batch_sizes=(1,), repeats=3,
+        base = dict(T=4, dtype="float64", batch_sizes=(1, 2), grad_batch_sizes=(1,), model_batch_sizes=(1, 2), repeats=3,
                     min_repeats=2, budget_s=2.0, warmup=1, peer_repeats=2, breakdown=False,
                     model_grad=False)
         base.update(changes)
@@ -653,7 +654,7 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
     fwd1, _ = measure(fn, (params, x1), bcfg)
     bwd1, _ = measure(grad, (params, x1), bcfg)
     rows = sweep(lambda b: jax.vmap(fn, in_axes=(None, 0)), lambda b: (params, make_x(b)),
-                 bcfg.batch_sizes, bcfg, bcfg.T, batch1=fwd1)
+                 bcfg.model_batch_sizes, bcfg, bcfg.T, batch1=fwd1)
     return {"batch1": {"fwd": fwd1, "fwd_bwd": bwd1}, "batched": {"fwd": rows}}
 
 
@@ -701,7 +702,7 @@ def _bench_full_model(bcfg: BenchConfig) -> tuple[dict, dict]:
         fw["batched"] = {"fwd": sweep(
             lambda b: jax.vmap(window, in_axes=(None, 0, 0, 0)),
             lambda b: (params, tile(crops, b), tile(boxes, b), jax.tree_util.tree_map(lambda x: tile(x, b), state)),
-            bcfg.batch_sizes, bcfg, T, batch1=fwd1)}
+            bcfg.model_batch_sizes, bcfg, T, batch1=fwd1)}
         fw["params"] = M.count_params(params)
 
         video = np.asarray(rng.integers(0, 256, size=(T, H, W, 3)), np.uint8)
