@@ -109,8 +109,8 @@ class BenchConfig:
         """Tiny and fast, for tests: T = 4, float64 throughout (the checks share our compiled
         functions), batch sizes (1, 2) forward and 1 for fwd+bwd (its compile is the slowest),
         three repeats."""
-        base = dict(T=4, dtype="float64", batch_sizes=(1, 2), grad_batch_sizes=(1,), model_batch_sizes=(1, 2), repeats=3,
-                    min_repeats=2, budget_s=2.0, warmup=1, peer_repeats=2, breakdown=False,
+        base = dict(T=4, dtype="float64", batch_sizes=(1, 2), grad_batch_sizes=(1,),
+                    model_batch_sizes=(1, 2), repeats=3, min_repeats=2, budget_s=2.0, warmup=1, peer_repeats=2, breakdown=False,
                     model_grad=False)
         base.update(changes)
         return cls(**base)
