@@ -20,6 +20,14 @@ name             shape              meaning
 ``inertia``      (24, 3, 3)         each body's inertia tensor about its COM, in q's frame
                                     (``R I_i Rᵀ``, supplement Eq. 15)
 ===============  =================  ==========================================================
+
+**Sources.** MJX's passes: ``kinematics``, ``com_pos``, ``crb`` + ``full_m`` (the MJCF says
+``jacobian="dense"``, so ``full_m`` returns the dense M that ``crb`` built, no extra work),
+``com_vel`` + ``rne`` (one RNE call gives the bias, with or without gravity). The 28 Jacobians
+come at once from MJX's ``cdof`` and a static ancestor mask (``point_jacobians``: one product
+instead of 28 ``mjx.jac`` tree walks), and every permutation to paper order is one gather with a
+static index. Measured on the 2-core CPU (benchmarks/NOTES.md, Changes): ``quantities`` lowers to
+≈ 13 300 StableHLO ops (was ≈ 13 900), ≈ 9 900 of them ``mjx.kinematics``.
 """
 
 from __future__ import annotations
@@ -51,6 +59,12 @@ class Quantities:
     inertia: jax.Array   # (24, 3, 3)
 
 
+ANG = slice(0, 3)  # MJX's 6D motion vectors (cdof, cvel): angular part first ...
+LIN = slice(3, 6)  # ... then linear
+# Static flat index: paper-order M (75, 75) from MuJoCo-order M in one gather, [k, l] ← [P[k], P[l]].
+_PAPER_FROM_QPOS_2D = (C.PAPER_FROM_QPOS[:, None] * C.NQ + C.PAPER_FROM_QPOS[None, :]).ravel()
+
+
 def check_state(name: str, x, size: int = C.NQ):
     """Shape (and, for concrete arrays, finiteness) check with an error naming ``name``."""
     shape = jnp.shape(x)
@@ -61,12 +75,15 @@ def check_state(name: str, x, size: int = C.NQ):
             raise ValueError(f"{name}: expected finite values, got NaN or inf")
 
 
-def _to_paper_cols(jac_mj):
-    """(..., 75) in MuJoCo dof order → paper order (columns of a Jacobian)."""
-    return jac_mj[..., C.PAPER_FROM_QPOS]
+def _to_paper_matrix(m_mj):
+    """(75, 75) in MuJoCo dof order (rows and columns) → paper order, one gather."""
+    return m_mj.reshape(-1)[_PAPER_FROM_QPOS_2D].reshape(C.NQ, C.NQ)
 
 
 def _data(body: Body, q, qd=None):
+    """MJX data after ``kinematics`` and ``com_pos`` at (q, q̇) (q̇ optional), floats in the body's
+    dtype. ``make_data``'s unused fields cost nothing once jitted (JAX drops them; a cached blank
+    Data gave the same op count), so the whole Data is built here."""
     m = body.model
     dt = m.body_mass.dtype
     d = mjx.make_data(m)
@@ -81,11 +98,43 @@ def _data(body: Body, q, qd=None):
     return m, d
 
 
-def _jacobians(m, d, points, body_ids):
-    """Linear and angular Jacobians (n, 3, 75), paper order, of world points on bodies."""
-    jacp, jacr = jax.vmap(lambda p, b: mjx.jac(m, d, p, b))(points, jnp.asarray(body_ids))
-    # mjx.jac returns (nv, 3): transpose once, here.
-    return _to_paper_cols(jnp.swapaxes(jacp, -1, -2)), _to_paper_cols(jnp.swapaxes(jacr, -1, -2))
+def dof_mask(m) -> np.ndarray:
+    """Which dofs move which body: ``mask[b, v]`` is True when dof v's body is b or an ancestor
+    of b (MuJoCo's ``mj_jac`` chain).  Static numpy from ``body_parentid``/``dof_bodyid``.
+    → (nbody, nv) bool, columns in MuJoCo dof order."""
+    parent = np.asarray(m.body_parentid)
+    if np.any(parent[1:] >= np.arange(1, parent.size)):
+        raise ValueError("m.body_parentid: expected every parent before its child (MuJoCo's order)")
+    ancestor = np.eye(parent.size, dtype=bool)  # ancestor[b, a]: a is b or an ancestor of b
+    for b in range(1, parent.size):
+        ancestor[b] |= ancestor[parent[b]]
+    return ancestor[:, np.asarray(m.dof_bodyid)]
+
+
+def _cross_cols(a, o):
+    """``a_v × o_n`` for every column v of a (3, V) and row n of o (n, 3).  → (n, 3, V)"""
+    nxt, prv = np.array([1, 2, 0]), np.array([2, 0, 1])  # (x, y, z) → (y, z, x), (z, x, y)
+    return a[nxt][None] * o[:, prv, None] - a[prv][None] * o[:, nxt, None]
+
+
+def point_jacobians(m, d, points, body_ids):
+    """Linear and angular Jacobians of world points on bodies, all at once, paper column order.
+
+    ``points`` (n, 3) world positions, ``body_ids`` (n,) static MuJoCo body ids; ``d`` after
+    ``mjx.com_pos`` (``cdof``, ``subtree_com``). With MJX's ``cdof`` rows (ω_v, v_v) — dof v's
+    unit motion, linear part at the subtree COM c of its tree's root — MuJoCo's ``mj_jac`` is::
+
+        J_p[:, v] = mask[b, v] (v_v + ω_v × (p − c)),   J_r[:, v] = mask[b, v] ω_v
+
+    (``mjx.jac`` per point; here one product for every point).  → 2 × (n, 3, 75)"""
+    body_ids = np.asarray(body_ids)
+    mask = dof_mask(m)[np.ix_(body_ids, C.PAPER_FROM_QPOS)][:, None, :]  # (n, 1, 75) static
+    cdof_t = d.cdof[C.PAPER_FROM_QPOS].T  # (6, 75): rows ω (3), v (3)
+    ang, lin = cdof_t[ANG], cdof_t[LIN]
+    offset = points - d.subtree_com[np.asarray(m.body_rootid)[body_ids]]  # (n, 3)
+    jacp = mask * (lin[None] + _cross_cols(ang, offset))
+    jacr = mask * ang[None]
+    return jacp, jacr
 
 
 def quantities(body: Body, q, qd, gravity=None) -> Quantities:
@@ -106,11 +155,14 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
     bid = np.asarray(body.body_id)
     sid = np.asarray(body.site_id)
     com = d.xipos[bid]
-    jac_com, jacr_com = _jacobians(m, d, com, bid)
     site_pos = d.site_xpos[sid]
-    jac_site, _ = _jacobians(m, d, site_pos, np.asarray(m.site_bodyid)[sid])
+    # All 28 Jacobians in one product: the 24 COMs, then the 4 sites (on their bodies).
+    jacp, jacr = point_jacobians(m, d, jnp.concatenate([com, site_pos]),
+                                 np.concatenate([bid, np.asarray(m.site_bodyid)[sid]]))
+    jac_com, jac_site = jacp[:C.N_JOINTS], jacp[C.N_JOINTS:]
+    jacr_com = jacr[:C.N_JOINTS]
     out = Quantities(
-        M=M[C.PAPER_FROM_QPOS][:, C.PAPER_FROM_QPOS],
+        M=_to_paper_matrix(M),
         bias=d.qfrc_bias[C.PAPER_FROM_QPOS],
         com=com,
         mass=m.body_mass[bid],
@@ -137,7 +189,7 @@ def mass_matrix(body: Body, q):
     check_state("q", q)
     m, d = _data(body, q)
     d = mjx.crb(m, d)
-    return mjx.full_m(m, d)[C.PAPER_FROM_QPOS][:, C.PAPER_FROM_QPOS]
+    return _to_paper_matrix(mjx.full_m(m, d))
 
 
 def bias_force(body: Body, q, qd, gravity=None):
@@ -158,7 +210,7 @@ def site_jacobians(body: Body, q):
     check_state("q", q)
     m, d = _data(body, q)
     sid = np.asarray(body.site_id)
-    jac, _ = _jacobians(m, d, d.site_xpos[sid], np.asarray(m.site_bodyid)[sid])
+    jac, _ = point_jacobians(m, d, d.site_xpos[sid], np.asarray(m.site_bodyid)[sid])
     return jac
 
 
@@ -174,7 +226,7 @@ def com_jacobians(body: Body, q):
     check_state("q", q)
     m, d = _data(body, q)
     bid = np.asarray(body.body_id)
-    return _jacobians(m, d, d.xipos[bid], bid)
+    return point_jacobians(m, d, d.xipos[bid], bid)
 
 
 def body_coms(body: Body, q):

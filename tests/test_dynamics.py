@@ -23,10 +23,13 @@ import numpy as np
 import pytest
 
 from dnd_jax import body, constants as C, dynamics, rotations
+from dnd_jax.mjx_backend import mjx
 from mujoco_reference import body_ids, paper_dof_index, set_state, site_ids
 
 N_SAMPLES = 20
 ATOL_F64 = 1e-6  # issue 2: MJX = MuJoCo C to 1e-6 in float64 ...
+ATOL_QUANTITIES = 1e-10  # issue 7: every field of ``quantities`` = MuJoCo C to 1e-10 in float64
+ATOL_JAC_MJX = 1e-12  # issue 7: ``point_jacobians`` = ``mjx.jac`` on the same MJX data
 RTOL_F32 = 1e-4  # ... and to 1e-4 relative in float32: max |Δ| ≤ 1e-4 · max |reference|, per sample and field
 TRANS = C.ROOT_TRANS  # paper columns of the root translation
 EULER_BETA = 1  # (α, β, γ): index of β within a joint's three angles
@@ -35,6 +38,11 @@ LOCKED_JOINTS = (C.JOINT["pelvis"], C.JOINT["L_knee"], C.JOINT["L_shoulder"], C.
 FIELDS = ("M", "bias", "bias_g", "jac_site", "jac_com", "jacr_com", "joints", "com", "site_pos",
           "xmat", "mass", "inertia")  # Quantities fields compared with MuJoCo C (bias_g: the bias with gravity)
 PUBLIC_FIELDS = ("M", "bias", "bias_g", "jac_site", "joints")
+# Arbitrary world points "attached" to bodies for the batched Jacobian: MuJoCo body ids (0 is
+# the world, which no dof moves), and points anywhere, off the bodies too.
+N_POINTS = 8
+POINT_BODIES = np.array([0, 1, 2, 5, 9, 13, 19, 24])
+POINTS = np.random.default_rng(7).uniform(-1.0, 1.0, (N_POINTS, 3))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -92,6 +100,11 @@ def _c_reference(betas, q, qd) -> dict:
         mujoco.mj_jacBodyCom(m, d, jp, jr, int(b))
         jacs["jac_com"].append(jp[:, dof])
         jacs["jacr_com"].append(jr[:, dof])
+    for p, b in zip(POINTS, POINT_BODIES):
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jac(m, d, jp, jr, p, int(b))
+        jacs.setdefault("jac_points", []).append(jp[:, dof])
+        jacs.setdefault("jacr_points", []).append(jr[:, dof])
     out.update({k: np.stack(v) for k, v in jacs.items()})
     jp = np.zeros((3, m.nv))  # linear Jacobian of the pelvis origin (Eq. 14)
     mujoco.mj_jac(m, d, jp, None, d.xpos[bid[0]].copy(), int(bid[0]))
@@ -168,10 +181,10 @@ def _stack(reference, field) -> np.ndarray:
 # MJX = MuJoCo C
 
 
-def _assert_f64(got, ref, field):
+def _assert_f64(got, ref, field, atol=ATOL_F64):
     assert got.shape == ref.shape, field
     for k in range(N_SAMPLES):
-        np.testing.assert_allclose(got[k], ref[k], rtol=0, atol=ATOL_F64, err_msg=f"{field}, sample {k}")
+        np.testing.assert_allclose(got[k], ref[k], rtol=0, atol=atol, err_msg=f"{field}, sample {k}")
 
 
 def _assert_f32(got, ref, field):
@@ -183,7 +196,8 @@ def _assert_f32(got, ref, field):
 
 @pytest.mark.parametrize("field", FIELDS)
 def test_quantities_match_mujoco_c_float64(mjx64, reference, field):
-    _assert_f64(mjx64[field], _stack(reference, field), field)
+    """Every field, 20 states each with its own random shape, gravity off and on: ≤ 1e-10."""
+    _assert_f64(mjx64[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
 
 
 @pytest.mark.parametrize("field", PUBLIC_FIELDS)
@@ -222,6 +236,87 @@ def test_shapes(mjx64):
               "xmat": (24, 3, 3), "mass": (24,), "inertia": (24, 3, 3)}
     for field, shape in shapes.items():
         assert mjx64[field].shape == (N_SAMPLES, *shape), field
+
+
+# ---------------------------------------------------------------------------------------------
+# The batched Jacobian (``point_jacobians``) = ``mjx.jac`` = MuJoCo C's ``mj_jac``
+
+
+def _point_jacobians_and_mjx_jac(b, q, dof):
+    """On MJX data built here (qpos by joint name, not by ``dynamics``): ``point_jacobians`` and
+    ``mjx.jac`` (one call per point, columns mapped to paper order by ``dof``) at the 24 COMs,
+    the 4 sites and ``POINTS`` on ``POINT_BODIES``.  → dict of (36, 3, 75)"""
+    m = b.model
+    d = mjx.make_data(m)
+    d = d.replace(qpos=jnp.zeros(C.NQ, q.dtype).at[dof].set(q))
+    d = mjx.com_pos(m, mjx.kinematics(m, d))
+    bid, sid = np.asarray(b.body_id), np.asarray(b.site_id)
+    points = jnp.concatenate([d.xipos[bid], d.site_xpos[sid], jnp.asarray(POINTS, q.dtype)])
+    bodies = np.concatenate([bid, np.asarray(m.site_bodyid)[sid], POINT_BODIES])
+    jacp, jacr = dynamics.point_jacobians(m, d, points, bodies)
+    ref_p, ref_r = jax.vmap(lambda p, i: mjx.jac(m, d, p, i))(points, jnp.asarray(bodies))  # (n, nv, 3)
+    to_paper = lambda j: jnp.swapaxes(j, -1, -2)[..., dof]  # noqa: E731
+    return {"jacp": jacp, "jacr": jacr, "mjx_jacp": to_paper(ref_p), "mjx_jacr": to_paper(ref_r)}
+
+
+@pytest.fixture(scope="module")
+def point_jac64(samples, template):
+    """float64, every sample (own shape): one jitted, vmapped function."""
+    betas, q, _ = samples
+    dof = paper_dof_index(template.mj_model)
+    bodies = body.load_batch(betas, dtype=jnp.float64)
+    fn = jax.jit(jax.vmap(lambda b, x: _point_jacobians_and_mjx_jac(b, x, dof)))
+    return {k: np.asarray(v) for k, v in fn(bodies, jnp.asarray(q, jnp.float64)).items()}
+
+
+def test_point_jacobians_match_mjx_jac(point_jac64):
+    """All points at once = ``mjx.jac`` point by point, ≤ 1e-12, linear and angular."""
+    for ours, ref in (("jacp", "mjx_jacp"), ("jacr", "mjx_jacr")):
+        assert point_jac64[ours].shape == (N_SAMPLES, C.N_JOINTS + 4 + N_POINTS, 3, C.NQ)
+        for k in range(N_SAMPLES):
+            np.testing.assert_allclose(point_jac64[ours][k], point_jac64[ref][k], rtol=0, atol=ATOL_JAC_MJX,
+                                       err_msg=f"{ours}, sample {k}")
+
+
+def test_point_jacobians_match_mujoco_c(point_jac64, reference):
+    """The same Jacobians against MuJoCo C: ``mj_jacBodyCom`` (COMs), ``mj_jacSite`` (sites),
+    ``mj_jac`` (arbitrary points on any body, the world included), ≤ 1e-10."""
+    com, site, pts = slice(0, C.N_JOINTS), slice(C.N_JOINTS, C.N_JOINTS + 4), slice(C.N_JOINTS + 4, None)
+    checks = (("jacp", com, "jac_com"), ("jacr", com, "jacr_com"), ("jacp", site, "jac_site"),
+              ("jacp", pts, "jac_points"), ("jacr", pts, "jacr_points"))
+    for ours, rows, ref in checks:
+        _assert_f64(point_jac64[ours][:, rows], _stack(reference, ref), ref, atol=ATOL_QUANTITIES)
+    np.testing.assert_array_equal(point_jac64["jacp"][:, C.N_JOINTS + 4], 0.0)  # the world's point
+
+
+def test_dof_mask_is_mujoco_c_chain(template, samples):
+    """``dof_mask[b]`` = the dofs with a nonzero column in MuJoCo C's ``mj_jacBody`` of body b
+    (linear or angular) at a generic state: b's own dofs and its ancestors'."""
+    m = template.mj_model
+    d = mujoco.MjData(m)
+    set_state(m, d, samples[1][2])
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    mask = dynamics.dof_mask(template.model)
+    assert mask.shape == (m.nbody, m.nv)
+    for b in range(m.nbody):
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacBody(m, d, jp, jr, b)
+        moved = np.any(np.abs(np.concatenate([jp, jr])) > 1e-12, axis=0)
+        np.testing.assert_array_equal(mask[b], moved, err_msg=f"body {b}")
+
+
+def test_dof_mask_rejects_child_before_parent():
+    from types import SimpleNamespace
+    bad = SimpleNamespace(body_parentid=np.array([0, 2, 0]), dof_bodyid=np.array([1, 2]))
+    with pytest.raises(ValueError, match="body_parentid"):
+        dynamics.dof_mask(bad)
+
+
+def test_mass_matrix_is_dense(template):
+    """``full_m`` returns ``crb``'s M as it is only for a dense model: MuJoCo C and MJX agree."""
+    assert template.mj_model.opt.jacobian == mujoco.mjtJacobian.mjJAC_DENSE
+    assert not mjx.is_sparse(template.model)
 
 
 # ---------------------------------------------------------------------------------------------
