@@ -157,9 +157,12 @@ def noise_sigmas(tc: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
         jitter = augment.q_sigmas(augment.NoiseConfig())
         slow = np.zeros_like(jitter)
     else:
-        from dnd_jax.frontends import mediapipe as mp_frontend  # reads the JSON file; no mediapipe import
+        # Reads frontends/mediapipe_noise.json; mediapipe itself is not imported. Imported here
+        # (0.7 s) at compile-time evaluation: its module-level tables must not be traced by a jit.
+        with jax.ensure_compile_time_eval():
+            from dnd_jax.frontends import mediapipe as mp_frontend
 
-        total, jitter = mp_frontend.q_sigmas("total"), mp_frontend.q_sigmas("jitter")
+            total, jitter = mp_frontend.q_sigmas("total"), mp_frontend.q_sigmas("jitter")
         slow = np.sqrt(np.maximum(total ** 2 - jitter ** 2, 0.0))
     return slow * tc.noise_scale, jitter * tc.noise_scale
 

@@ -62,3 +62,65 @@ def test_two_devices_equal_one_device():
     moved = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(p1),
                                                             jax.tree_util.tree_leaves(params)))
     assert moved > 0  # the step did update the parameters
+
+
+# ---------------------------------------------------------------------------------------------
+# The dynamics stage's input noise (TrainConfig.noise), against the measured numbers on file
+
+NOISE_FILE = Path(__file__).resolve().parent.parent / "dnd_jax" / "frontends" / "mediapipe_noise.json"
+
+
+def _file_sigmas(suffix: str) -> np.ndarray:
+    """σ per q entry (75,) read straight from the JSON file (root translation, then the joints'
+    Euler angles in SMPL order)."""
+    import json
+
+    from dnd_jax import constants as C
+
+    d = json.loads(NOISE_FILE.read_text())
+    s = np.empty(C.NQ)
+    s[C.ROOT_TRANS] = d[f"sigma_trans{suffix}_m"]
+    s[C.POSE] = np.ravel([d[f"sigma_euler{suffix}_rad"][n] for n in C.JOINT_NAMES])
+    return s
+
+
+def _draws(tc, n_windows=4000, T=16):
+    q = np.zeros((n_windows, T, 75))
+    keys = jax.random.split(jax.random.key(7), n_windows)
+    return np.asarray(jax.jit(jax.vmap(lambda g, k: train_lib.make_q_kin(g, k, tc)))(q, keys))
+
+
+def test_mediapipe_noise_has_the_measured_total_and_jitter_sigmas():
+    total, jitter = _file_sigmas(""), _file_sigmas("_jitter")
+    assert np.all(total > jitter)  # the file's error is mostly slow: a per-window offset is needed
+    eps = _draws(train_lib.TrainConfig(noise="mediapipe"))
+    # Each frame's error has the total σ (4000 independent window offsets: σ to ≈ 1 %).
+    np.testing.assert_allclose(eps.reshape(-1, 75).std(0), total, rtol=0.06)
+    # Frame-to-frame differences see only the white part: σ_jitter·√2.
+    np.testing.assert_allclose(np.diff(eps, axis=1).reshape(-1, 75).std(0), jitter * np.sqrt(2), rtol=0.03)
+
+
+def test_authors_noise_is_white_with_the_papers_sigmas():
+    import math
+
+    from dnd_jax import constants as C
+
+    eps = _draws(train_lib.TrainConfig(noise="authors", noise_scale=2.0), n_windows=1000)
+    sig = np.full(C.NQ, math.pi / 90)  # supplement: 2°, 5° at hips/shoulders, 20° at knees/elbows
+    sig[C.ROOT_TRANS] = 0.0
+    for names, s in ((("L_hip", "R_hip", "L_shoulder", "R_shoulder"), math.pi / 36),
+                     (("L_knee", "R_knee", "L_elbow", "R_elbow"), math.pi / 9)):
+        for n in names:
+            sig[C.POSE.start + 3 * C.JOINT[n]:C.POSE.start + 3 * C.JOINT[n] + 3] = s
+    pose = eps.reshape(-1, 75)[:, C.POSE]
+    np.testing.assert_allclose(pose.std(0), 2.0 * sig[C.POSE], rtol=0.03)
+    np.testing.assert_allclose(np.diff(eps, axis=1).reshape(-1, 75)[:, C.POSE].std(0),
+                               2.0 * sig[C.POSE] * np.sqrt(2), rtol=0.03)
+    assert np.all(eps[..., C.ROOT_TRANS] == 0)
+
+
+def test_train_config_rejects_unknown_stage_and_noise():
+    with pytest.raises(ValueError, match="noise"):
+        train_lib.TrainConfig(noise="gaussian")
+    with pytest.raises(ValueError, match="stage"):
+        train_lib.TrainConfig(stage="joint")
