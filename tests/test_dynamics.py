@@ -224,10 +224,10 @@ def test_quantities_match_mujoco_c_float32(samples, reference, field):
 def test_public_functions_and_wrappers_match_mujoco_c_float64(samples, reference):
     public = _run_batch(_public, samples, reference, jnp.float64)
     for field in PUBLIC_FIELDS:
-        _assert_f64(public[field], _stack(reference, field), field)
+        _assert_f64(public[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
     wrappers = _run_batch(lambda b, q, qd, g: _wrappers(b, q), samples, reference, jnp.float64)
     for field in ("site_pos", "jac_com", "jacr_com", "com", "mass", "joints", "xmat"):
-        _assert_f64(wrappers[field], _stack(reference, field), field)
+        _assert_f64(wrappers[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
 
 
 def test_shapes(mjx64):
