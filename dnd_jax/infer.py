@@ -81,10 +81,17 @@ def _check_fps(fps) -> None:
         raise ValueError(f"fps: expected a positive number, got {fps}")
 
 
-def _resolve_params(params, config):
-    """(params, config), the bundled checkpoint's when params is None."""
+# The bundled checkpoint whose dynamics networks were trained with the MediaPipe frontend's noise
+# model (``frontends.mediapipe.noise_config``); ``frontend="mediapipe"`` prefers it when shipped.
+FRONTEND_CHECKPOINTS = {"mediapipe": ckpt_lib.BUNDLED.parent / "mediapipe"}
+
+
+def _resolve_params(params, config, frontend: str = "backbone"):
+    """(params, config), the bundled checkpoint's when params is None: for ``frontend`` its own
+    bundled checkpoint (``FRONTEND_CHECKPOINTS``) if that folder exists, else the default one."""
     if params is None:
-        params, bundled_cfg = ckpt_lib.load_bundled()
+        own = FRONTEND_CHECKPOINTS.get(frontend)
+        params, bundled_cfg = ckpt_lib.load(own) if own is not None and own.exists() else ckpt_lib.load_bundled()
         config = config or bundled_cfg
     if config is None:
         raise ValueError("config: expected the ModelConfig of params (dnd_jax.checkpoint.load returns it)")
@@ -140,7 +147,7 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
     if fps is None:
         fps = file_fps or 30.0
     _check_fps(fps)
-    params, config = _resolve_params(params, config)
+    params, config = _resolve_params(params, config, frontend)
     T, H, W, _ = frames.shape
     K = default_intrinsics(W, H, fov_deg) if K is None else np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):

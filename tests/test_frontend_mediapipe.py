@@ -404,3 +404,119 @@ def test_noise_model_feeds_the_augmentation():
         assert noisy.shape == (4, C.NQ)
     with pytest.raises(ValueError, match="part"):
         fm.noise_config("white")
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole path on the real clip, experiments/real_video.py, the frontend's checkpoint
+
+
+def test_resolve_params_prefers_the_frontend_checkpoint(tmp_path, monkeypatch):
+    """infer's param resolution: frontend="mediapipe" loads assets/checkpoints/mediapipe when that
+    folder exists (here a copy of the bundled one saved with another window length, so the two
+    can be told apart), the bundled default otherwise; given params are passed through."""
+    import importlib
+
+    from dnd_jax import checkpoint
+
+    infer_mod = importlib.import_module("dnd_jax.infer")
+    params, cfg = checkpoint.load_bundled()
+    own = tmp_path / "mediapipe"
+    monkeypatch.setitem(infer_mod.FRONTEND_CHECKPOINTS, "mediapipe", own)
+    assert infer_mod._resolve_params(None, None, "mediapipe")[1] == cfg  # not shipped: the default
+    checkpoint.save(own, params, cfg.replace(window=cfg.window // 2))
+    assert infer_mod._resolve_params(None, None, "mediapipe")[1].window == cfg.window // 2
+    assert infer_mod._resolve_params(None, None, "backbone")[1] == cfg
+    assert infer_mod._resolve_params(None, None)[1] == cfg
+    given = {"dynamics": None}
+    assert infer_mod._resolve_params(given, cfg, "mediapipe") == (given, cfg)
+    with pytest.raises(ValueError, match="config"):
+        infer_mod._resolve_params(given, None, "mediapipe")
+
+
+def test_real_video_report_measures():
+    """The report's jitter on a known trajectory (constant acceleration a: every second
+    difference is a/fps², so the mean is |a| whatever the rate) and bone stability of a rigid
+    and of a stretching skeleton."""
+    from experiments import real_video as rv
+
+    T, fps = 20, 30.0
+    t = np.arange(T) / fps
+    a = np.array([0.0, 3.0, 4.0])  # |a| = 5 m/s²
+    base = np.asarray(body.rest_offsets(np.zeros(body.N_BETAS)))
+    J = np.zeros((T, C.N_JOINTS, 3))
+    for i, p in enumerate(C.PARENTS):
+        J[:, i] = (0.0 if p < 0 else J[:, p]) + base[i]
+    J = J + (0.5 * t[:, None] ** 2 * a)[:, None, :]
+    valid = np.ones(T, bool)
+    got = rv.jitter(J, valid, fps)
+    np.testing.assert_allclose(got["abs_m_s2"], 5.0, rtol=1e-9)
+    np.testing.assert_allclose(got["abs_mm_per_frame2"], 5.0 / fps ** 2 * 1000.0, rtol=1e-9)
+    assert got["rel_m_s2"] < 1e-9  # every joint has the same acceleration
+    valid[[5, 12]] = False  # runs 0–4, 6–11, 13–19: the same mean
+    np.testing.assert_allclose(rv.jitter(J, valid, fps)["abs_m_s2"], 5.0, rtol=1e-9)
+    assert rv.bone_cv(J, np.ones(T, bool))["max"] < 1e-12
+    stretch = J.copy()
+    k = C.JOINT["L_knee"]
+    for tt in range(T):  # the left shank's length alternates ±10 %
+        stretch[tt, C.JOINT["L_ankle"]] = J[tt, k] + (1.0 + 0.1 * (-1) ** tt) * (J[tt, C.JOINT["L_ankle"]] - J[tt, k])
+    cv = rv.bone_cv(stretch, np.ones(T, bool))
+    np.testing.assert_allclose(cv["per_bone"]["L_ankle"], 0.1, rtol=1e-9)  # std/mean of 1 ± 0.1
+    np.testing.assert_allclose(cv["long_bones"]["shank"], 0.05, rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def real_slice(shared_dir, tmp_path_factory):
+    """experiments.real_video.run on the clip's first 48 frames (0.8 s at 60 fps → 24 at 30)."""
+    from experiments import real_video as rv
+
+    out = tmp_path_factory.mktemp("real_video")
+    rep = rv.run(shared_dir / VIDEO, out, max_frames=48, overlay_side=160, verbose=False)
+    return rep, out
+
+
+@pytest.mark.skipif(not HAVE_MEDIAPIPE, reason=f"mediapipe is not installed (`{fm.INSTALL_COMMAND}`)")
+def test_real_video_experiment_writes_its_outputs(real_slice):
+    """The script on a short slice: frontend → resample → physics; its report, overlay (before |
+    after), rerun recording and npz are written whole (no temporary file left), and the
+    measures are what they claim: q_kin on one fitted body and the physics body are rigid."""
+    import json
+
+    from dnd_jax import export, video
+
+    rep, out = real_slice
+    assert rep["frames"]["total"] == 48 and rep["frames"]["tracked"] / 48 > 0.9
+    assert rep["resampled"] and rep["rate_compared_fps"] == 30.0 and rep["frames"]["model_rate"] == 24
+    names = {p.name for p in out.iterdir()}
+    assert names == {"report.json", "report.md", "overlay.mp4", "recording.rrd", "motion.npz"}, names
+    assert json.loads((out / "report.json").read_text())["verdict"] == rep["verdict"]
+    assert "| jitter, absolute joints (mm/frame²) |" in (out / "report.md").read_text()
+    info = video.video_info(out / "overlay.mp4")
+    assert info.n_frames == 24 and info.height == 160 and info.width == 2 * 90  # two 90×160 panels
+    assert (out / "recording.rrd").stat().st_size > 10_000
+    m = export.load_npz(out / "motion.npz")
+    assert m.n_frames == 24 and np.all(np.isfinite(m.q)) and np.all(np.isfinite(m.joints_world))
+    for side in ("before", "after"):
+        assert rep[side]["bone_cv"]["max"] < 1e-4, (side, rep[side]["bone_cv"]["max"])
+        for key, v in rep[side]["jitter"].items():
+            assert np.isfinite(v) and v > 0, (side, key, v)
+        for frame in ("own", "feet_plane"):
+            assert rep[side]["feet"][frame]["GP_mm"] >= 0.0
+    assert 0.005 < rep["landmark_bone_cv_long"] < 0.3  # BlazePose's raw bones do vary
+    g = rep["ground_gravity"]
+    assert 0.0 <= g["model_vs_image_vertical_deg"] < 90.0 and 0.0 <= g["feet_vs_image_vertical_deg"] < 90.0
+
+
+@pytest.mark.skipif(not HAVE_MEDIAPIPE, reason=f"mediapipe is not installed (`{fm.INSTALL_COMMAND}`)")
+def test_infer_mediapipe_on_the_real_clip(shared_dir, real_slice):
+    """``infer(frames, frontend="mediapipe")`` end to end on the clip's first 32 frames: a
+    Motion of finite values, the track kept on > 90 % of the frames (after ``real_slice``, so
+    the physics step is compiled once)."""
+    import dnd_jax
+    from dnd_jax import video
+
+    frames, fps = video.read_video(shared_dir / VIDEO, max_frames=32)
+    m = dnd_jax.infer(frames, fps=fps, frontend="mediapipe").to_numpy()
+    assert m.n_frames == 32 and np.asarray(m.valid).mean() > 0.9
+    for name in ("q", "q_kin", "joints_cam", "joints_world", "trans_world", "contact_prob", "gravity_cam"):
+        assert np.all(np.isfinite(getattr(m, name))), name
+    assert np.all(m.joints_cam[:, 0, 2] > 1.0)  # in front of the camera
