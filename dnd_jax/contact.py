@@ -32,17 +32,37 @@ paper's constraint; as b̂_j → 0 the box widens to ε / b_min (10 m/s at the d
 1e-3), which no realistic motion reaches, so the row is inactive. For b̂ ∈ (0, 1) the box is
 finite and, where it binds, ∂x*/∂b̂_j flows through the bound u_j = ε_j(b̂_j) by the QP's
 KKT-based VJP (``dnd_jax.qp``). With hard b̂ ∈ {0, 1} this is exactly the paper's rule.
+
+**Solved in the rows' space** (``ContactQPConfig.solver = "box"``, the default). The QP has 78
+variables but only m = 3 n_c = 12 rows, and its only constraints are the box on A x, so it is
+exactly the 12-variable box QP of ``dnd_jax.boxqp`` (its docstring derives it):
+
+    S = A W⁻¹ Aᵀ (m, m),  c = A x',   y = argmin (B) of (S, c, l, u),
+    x* = x' + W⁻¹ Aᵀ y,          A x* = the in-contact points' world velocities.
+
+With the mass metric W⁻¹ Aᵀ = [m_tot M⁻¹ A_qᵀ; A_tᵀ] (A_q, A_t: the q̇ and q̇_trans columns)
+costs two triangular solves with the Cholesky factor of M, which the rollout already has from
+Eq. 9 (``M_chol``). S is only positive semidefinite if two rows coincide (two sites on one
+spot); ``dnd_jax.boxqp`` factorises with a tiny regulariser and refines against S itself.
+``solver = "admm"`` solves the full 78-variable QP with ``dnd_jax.qp``
+instead (Ruiz + ADMM + polish): the same solution, kept for comparison.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 from flax import struct
 
+from dnd_jax.boxqp import DEFAULT_ITERS, solve_box_qp
 from dnd_jax.qp import solve_qp
 
 ROOT_TRANS_COLS = slice(0, 3)
 N_TRAJ = 3  # q̇_trans
+SOLVERS = ("box", "admm")
 
 
 @struct.dataclass
@@ -57,7 +77,11 @@ class ContactQPConfig:
     # box limit (measured: 10 m/s vs 0.1–3 m/s with "mass" on the same window).
     weight: str = struct.field(pytree_node=False, default="mass")  # or "identity"
     w_identity: float = struct.field(pytree_node=False, default=0.0)
-    iters: int = struct.field(pytree_node=False, default=60)
+    iters: int = struct.field(pytree_node=False, default=60)           # ADMM iterations ("admm")
+    # "box" (default): the 12-variable box QP in the rows' space (dnd_jax.boxqp); "admm": the
+    # full 78-variable QP by dnd_jax.qp (the old path, same solution).
+    solver: str = struct.field(pytree_node=False, default="box")
+    box_iters: int = struct.field(pytree_node=False, default=DEFAULT_ITERS)  # active-set steps ("box")
 
 
 def world_velocity_rows(jac_site, R_cam):
@@ -74,30 +98,24 @@ def world_points(site_pos, q_root, q_trans, R_cam):
     return (site_pos - q_root) @ R_cam + q_trans
 
 
-def build_qp(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
-             cfg: ContactQPConfig = ContactQPConfig()):
-    """The QP (Q, c, A, l, u) of the constrained update for one step (module docstring).
-
-    jac_site (nc, 3, nv) at q_t; height (nc,) the points' world heights at t (``world_points``
-    with the camera of time t); R_cam (3, 3) the updated world→camera rotation (the pseudocode
-    updates it before ``cvx_layer``); qd (nv,) unconstrained q̇', qd_trans (3,) world; b (nc,)
-    contact states; M (nv, nv) for the "mass" weight. Returns Q (n, n), c (n,), A (m, n), l, u (m,), n = nv + 3,
-    m = 3 nc (+ nc with non-penetration)."""
-    nc, _, nv = jac_site.shape
-    dt_ = jac_site.dtype
-    x0 = jnp.concatenate([qd, qd_trans])
+def _metric(M, nv, dtype, cfg: ContactQPConfig):
+    """W (n, n) of the objective (module docstring), n = nv + 3."""
     if cfg.weight == "identity":
-        W = jnp.eye(nv + N_TRAJ, dtype=dt_)
-    elif cfg.weight == "mass":
+        return jnp.eye(nv + N_TRAJ, dtype=dtype)
+    if cfg.weight == "mass":
         if M is None:
             raise ValueError("M: weight 'mass' needs the mass matrix, got None")
         m_tot = M[0, 0]  # the root-translation block of M is m_total · I
-        W = jnp.zeros((nv + N_TRAJ, nv + N_TRAJ), dt_).at[:nv, :nv].set(M / m_tot)
-        W = W.at[nv:, nv:].set(jnp.eye(N_TRAJ, dtype=dt_))
-        W = W + cfg.w_identity * jnp.eye(nv + N_TRAJ, dtype=dt_)
-    else:
-        raise ValueError(f"weight: expected 'identity' or 'mass', got {cfg.weight!r}")
-    rows = world_velocity_rows(jac_site, R_cam)  # (nc, 3, n)
+        W = jnp.zeros((nv + N_TRAJ, nv + N_TRAJ), dtype).at[:nv, :nv].set(M / m_tot)
+        W = W.at[nv:, nv:].set(jnp.eye(N_TRAJ, dtype=dtype))
+        return W + cfg.w_identity * jnp.eye(nv + N_TRAJ, dtype=dtype)
+    raise ValueError(f"weight: expected 'identity' or 'mass', got {cfg.weight!r}")
+
+
+def _bounds(height, b, dt, cfg: ContactQPConfig):
+    """The box l ≤ A x ≤ u: ±ε/max(b̂, b_min) per contact, the vertical row's lower bound raised
+    to −h/dt with non-penetration (module docstring).  height, b (nc,) → l, u (nc, 3)."""
+    nc = b.shape[0]
     half = cfg.eps / jnp.maximum(b, cfg.b_min)  # (nc,)
     lo = -jnp.broadcast_to(half[:, None], (nc, 3))
     hi = jnp.broadcast_to(half[:, None], (nc, 3))
@@ -105,14 +123,75 @@ def build_qp(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
         lo_z = jnp.maximum(lo[:, 2], -height / dt)
         lo = lo.at[:, 2].set(lo_z)
         hi = hi.at[:, 2].set(jnp.maximum(hi[:, 2], lo_z))
-    A = rows.reshape(nc * 3, nv + N_TRAJ)
+    return lo, hi
+
+
+def build_qp(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
+             cfg: ContactQPConfig = ContactQPConfig()):
+    """The QP (Q, c, A, l, u) of the constrained update for one step (module docstring).
+
+    jac_site (nc, 3, nv) at q_t; height (nc,) the points' world heights at t (``world_points``
+    with the camera of time t); R_cam (3, 3) the updated world→camera rotation (the pseudocode
+    updates it before ``cvx_layer``); qd (nv,) unconstrained q̇', qd_trans (3,) world; b (nc,)
+    contact states; M (nv, nv) for the "mass" weight. Returns Q (n, n), c (n,), A (m, n), l, u (m,),
+    n = nv + 3, m = 3 nc (non-penetration is merged into the vertical rows)."""
+    nc, _, nv = jac_site.shape
+    x0 = jnp.concatenate([qd, qd_trans])
+    W = _metric(M, nv, jac_site.dtype, cfg)
+    A = world_velocity_rows(jac_site, R_cam).reshape(nc * 3, nv + N_TRAJ)
+    lo, hi = _bounds(height, b, dt, cfg)
     return W, -W @ x0, A, lo.reshape(-1), hi.reshape(-1)
 
 
+def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig):
+    """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by the Cholesky factor of W_q, the
+    q̇_trans block (a multiple of I₃) by a division (module docstring)."""
+    A_q, A_t = A[:, :nv], A[:, nv:]  # (m, nv), (m, 3)
+    if cfg.weight == "identity":
+        return A.T
+    if cfg.weight != "mass":
+        raise ValueError(f"weight: expected 'identity' or 'mass', got {cfg.weight!r}")
+    if M is None:
+        raise ValueError("M: weight 'mass' needs the mass matrix, got None")
+    m_tot = M[0, 0]  # the root-translation block of M is m_total · I
+    if cfg.w_identity == 0.0:
+        # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's factor when given.
+        L = jsl.cholesky(M, lower=True) if M_chol is None else M_chol
+        top = m_tot * jsl.cho_solve((L, True), A_q.T)
+    else:
+        W_q = M / m_tot + cfg.w_identity * jnp.eye(nv, dtype=M.dtype)
+        top = jsl.cho_solve((jsl.cholesky(W_q, lower=True), True), A_q.T)
+    return jnp.concatenate([top, A_t.T / (1.0 + cfg.w_identity)], axis=0)
+
+
+class Projection(NamedTuple):
+    """The constrained update's result (main paper Eq. 15)."""
+
+    qd: jax.Array         # (nv,)    q̇*, camera frame
+    qd_trans: jax.Array   # (3,)     q̇*_trans, world
+    vel_world: jax.Array  # (nc, 3)  A_j x*: the contact points' world velocities after the update
+
+
 def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
-            cfg: ContactQPConfig = ContactQPConfig()):
-    """Main paper Eq. 15 as a QP: (q̇', q̇'_trans) → (q̇*, q̇*_trans).  Shapes as ``build_qp``."""
-    Q, c, A, l, u = build_qp(jac_site, height, R_cam, qd, qd_trans, b, dt, M, cfg)
-    x = solve_qp(Q, c, A, l, u, iters=cfg.iters)
-    nv = qd.shape[0]
-    return x[:nv], x[nv:]
+            cfg: ContactQPConfig = ContactQPConfig(), M_chol=None) -> Projection:
+    """Main paper Eq. 15 as a QP: (q̇', q̇'_trans) → (q̇*, q̇*_trans, A x*).
+
+    Shapes as ``build_qp``; ``M_chol`` (nv, nv), optional: the lower Cholesky factor of M
+    (only its lower triangle is read) to spare a second factorisation ("box" solver, mass
+    metric with ``w_identity = 0``). Returns a ``Projection``."""
+    if cfg.solver not in SOLVERS:
+        raise ValueError(f"cfg.solver: expected one of {SOLVERS}, got {cfg.solver!r}")
+    nc, _, nv = jac_site.shape
+    x0 = jnp.concatenate([qd, qd_trans])  # (n,)
+    A = world_velocity_rows(jac_site, R_cam).reshape(nc * 3, nv + N_TRAJ)  # (m, n)
+    if cfg.solver == "admm":
+        Q = _metric(M, nv, jac_site.dtype, cfg)
+        lo, hi = _bounds(height, b, dt, cfg)
+        x = solve_qp(Q, -Q @ x0, A, lo.reshape(-1), hi.reshape(-1), iters=cfg.iters)
+    else:
+        WiAt = _metric_inv_rows(A, M, M_chol, nv, cfg)  # (n, m)
+        S = A @ WiAt                                     # (m, m)
+        lo, hi = _bounds(height, b, dt, cfg)
+        y = solve_box_qp(S, A @ x0, lo.reshape(-1), hi.reshape(-1), iters=cfg.box_iters)
+        x = x0 + WiAt @ y
+    return Projection(qd=x[:nv], qd_trans=x[nv:], vel_world=(A @ x).reshape(nc, 3))

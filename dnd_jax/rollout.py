@@ -179,9 +179,11 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
                                          **rot)
     else:
         inertial = jnp.zeros_like(tau)
+    M_chol = None
     if cfg.mode == "dynamics":
         rhs = tau + h_grf - h_g - h_c + inertial  # Eq. 9
-        qdd = jsl.cho_solve(jsl.cho_factor(Qs.M, lower=True), rhs)
+        M_chol, _ = jsl.cho_factor(Qs.M, lower=True)  # reused by the constrained update
+        qdd = jsl.cho_solve((M_chol, True), rhs)
         qd_new = qd + qdd * dt  # Eq. 11
     elif cfg.mode == "acc":
         qd_new = qd + x["qdd"] * dt
@@ -197,11 +199,13 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     else:  # the baselines: the world root follows the camera-frame root velocity
         qd_trans_new = R_next.T @ qd_new[C.ROOT_TRANS]
     sites_world = contact.world_points(Qs.site_pos, q[C.ROOT_TRANS], state.q_trans, R_cam)
-    if cfg.qp:
-        qd_new, qd_trans_new = contact.project(
-            Qs.jac_site, sites_world[:, 2], R_next, qd_new, qd_trans_new, b, dt, Qs.M, cfg.qp_cfg)
-    rows = contact.world_velocity_rows(Qs.jac_site, R_next)  # (nc, 3, nv + 3)
-    vel_world = rows @ jnp.concatenate([qd_new, qd_trans_new])
+    if cfg.qp:  # Eq. 15; the projection also returns the points' world velocities A x*
+        qd_new, qd_trans_new, vel_world = contact.project(
+            Qs.jac_site, sites_world[:, 2], R_next, qd_new, qd_trans_new, b, dt, Qs.M, cfg.qp_cfg,
+            M_chol=M_chol)
+    else:
+        rows = contact.world_velocity_rows(Qs.jac_site, R_next)  # (nc, 3, nv + 3)
+        vel_world = rows @ jnp.concatenate([qd_new, qd_trans_new])
     new = RolloutState(q=q + qd_new * dt, qd=qd_new, q_trans=state.q_trans + qd_trans_new * dt,
                        qd_trans=qd_trans_new, R_cam=R_next)  # Eq. 13–14
     new = jax.tree_util.tree_map(lambda a, ref: a.astype(ref.dtype), new, state)  # the carry's dtype
