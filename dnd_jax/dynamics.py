@@ -128,6 +128,13 @@ def point_jacobians(m, d, points, body_ids):
 
     (``mjx.jac`` per point; here one product for every point).  → 2 × (n, 3, 75)"""
     body_ids = np.asarray(body_ids)
+    if body_ids.ndim != 1 or not np.issubdtype(body_ids.dtype, np.integer):
+        raise TypeError(f"body_ids: expected a static 1-D integer array, got {body_ids.dtype} {body_ids.shape}")
+    if jnp.shape(points) != (body_ids.size, 3):
+        raise ValueError(f"points: expected shape ({body_ids.size}, 3), got {jnp.shape(points)}")
+    nbody = np.asarray(m.body_parentid).size
+    if body_ids.size and (body_ids.min() < 0 or body_ids.max() >= nbody):
+        raise ValueError(f"body_ids: expected ids in [0, {nbody}), got {body_ids.min()}..{body_ids.max()}")
     mask = dof_mask(m)[np.ix_(body_ids, C.PAPER_FROM_QPOS)][:, None, :]  # (n, 1, 75) static
     cdof_t = d.cdof[C.PAPER_FROM_QPOS].T  # (6, 75): rows ω (3), v (3)
     ang, lin = cdof_t[ANG], cdof_t[LIN]

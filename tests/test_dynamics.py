@@ -313,6 +313,17 @@ def test_dof_mask_rejects_child_before_parent():
         dynamics.dof_mask(bad)
 
 
+def test_point_jacobians_bad_input(template):
+    m = template.model
+    d = mjx.com_pos(m, mjx.kinematics(m, mjx.make_data(m)))
+    with pytest.raises(ValueError, match=r"points: expected shape \(2, 3\)"):
+        dynamics.point_jacobians(m, d, np.zeros((3, 3)), [1, 2])
+    with pytest.raises(ValueError, match=r"body_ids: expected ids in \[0, 25\)"):
+        dynamics.point_jacobians(m, d, np.zeros((1, 3)), [25])
+    with pytest.raises(TypeError, match="body_ids: expected a static 1-D integer array"):
+        dynamics.point_jacobians(m, d, np.zeros((1, 3)), [1.0])
+
+
 def test_mass_matrix_is_dense(template):
     """``full_m`` returns ``crb``'s M as it is only for a dense model: MuJoCo C and MJX agree."""
     assert template.mj_model.opt.jacobian == mujoco.mjtJacobian.mjJAC_DENSE
