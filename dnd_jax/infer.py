@@ -31,9 +31,23 @@ FRONTENDS = ("backbone", "mediapipe")
 
 
 def default_intrinsics(width: int, height: int, fov_deg: float = 60.0) -> np.ndarray:
-    """Pinhole K with the principal point at the centre and a horizontal field of view."""
-    f = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2.0)
+    """Pinhole K: square pixels, the principal point at the centre, ``fov_deg`` across the
+    longer image side (the MediaPipe frontend's convention, so a portrait phone clip and its
+    landscape twin get the same focal length)."""
+    f = 0.5 * max(width, height) / np.tan(np.deg2rad(fov_deg) / 2.0)
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def model_rate_frames(n_frames: int, fps: float, model_fps: float) -> np.ndarray:
+    """Indices of the input frames nearest the model's sample times k / model_fps.  → (n,)
+
+    The rollout integrates at the model's rate (``cfg.rollout.fps``, DyNet and the PD gains are
+    trained there), so a video at another rate is sampled at that rate first; the returned
+    ``Motion`` is at the model's rate (its ``fps``)."""
+    from dnd_jax.data.motion import sample_positions
+
+    i0, w = sample_positions(n_frames, fps, model_fps)
+    return np.minimum(i0 + (w >= 0.5), n_frames - 1)
 
 
 def _check_video(video):
@@ -137,9 +151,12 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
 
     video: uint8 (T, H, W, 3) RGB (numpy or JAX) or a path OpenCV can read. params: from
     ``dnd_jax.checkpoint.load`` (with ``config``), or None for the bundled checkpoint. fps: the
-    video's rate (default: the file's, else 30; the rollout integrates at the model's fps).
-    boxes: (T, 4) person boxes x0, y0, x1, y1 (default: the whole frame, letterboxed). K (3, 3)
-    intrinsics (default: ``default_intrinsics`` with ``fov_deg``). frontend: "backbone" or
+    video's rate (default: the file's, else 30). The rollout integrates at the model's rate
+    ``config.rollout.fps``: a video at another rate is sampled at that rate first (nearest
+    frames; the MediaPipe path runs the frontend on every frame and resamples its q_kin, slerp),
+    and the ``Motion`` comes back at the model's rate (``Motion.fps``). boxes: (T, 4) person
+    boxes x0, y0, x1, y1 (default: the whole frame, letterboxed). K (3, 3) intrinsics (default:
+    ``default_intrinsics`` with ``fov_deg``, across the longer side). frontend: "backbone" or
     "mediapipe" (the BlazePose motion-only path)."""
     if frontend not in FRONTENDS:
         raise ValueError(f"frontend: expected one of {FRONTENDS}, got {frontend!r}")
@@ -154,18 +171,23 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         raise ValueError(f"K: expected shape (3, 3), got {K.shape}")
     boxes3 = _check_boxes(boxes, T, W, H)
     win = config.window
-    valid = np.ones(T, bool)
+    model_fps = config.rollout.fps
 
     if frontend == "mediapipe":
+        from dnd_jax.data.motion import resample_q
         from dnd_jax.frontends import mediapipe as mp_frontend
 
-        est = mp_frontend.estimate(frames, K=K)
-        q_kin_all = np.asarray(est.q_kin, np.float32)
+        est = mp_frontend.estimate(frames, K=K, fps=fps)  # every frame: its tracker wants them all
+        q_kin_all = np.asarray(resample_q(est.q_kin, fps, model_fps), np.float32)
+        valid = np.asarray(est.valid, bool)[model_rate_frames(T, fps, model_fps)]
         betas = jnp.asarray(est.betas, jnp.float32)
-        valid = np.asarray(est.valid, bool)
+        T = q_kin_all.shape[0]
         step = _window_step_motion(config)
     else:
-        crops_all = make_crops(frames, boxes3, config.crop_size)
+        idx = model_rate_frames(T, fps, model_fps)
+        crops_all = make_crops(frames[idx], boxes3[idx], config.crop_size)
+        T = len(idx)
+        valid = np.ones(T, bool)
         step = _window_step(config)
 
     if frontend == "mediapipe":
@@ -174,7 +196,7 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         run = lambda sl, first, state: step(  # noqa: E731
             params, _pad(crops_all[sl], win), jnp.asarray(_pad(boxes3[sl], win), jnp.float32),
             jnp.asarray(K, jnp.float32), state, first)
-    return _run_windows(run, T, win, valid, fps, progress)
+    return _run_windows(run, T, win, valid, model_fps, progress)
 
 
 def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Motion:
@@ -206,8 +228,10 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     """Motion-only mode: a kinematic estimate from any other estimator → physical ``Motion``.
 
     q_kin (T, 75) camera-frame paper layout (e.g. from HybrIK/4D-Humans converted with
-    ``dnd_jax.ik``, or ``frontends.mediapipe``), betas (10,) our shape space. Same windows,
-    carried state and compiled step as ``infer``."""
+    ``dnd_jax.ik``, or ``frontends.mediapipe``) at ``fps``, betas (10,) our shape space. Same
+    windows, carried state and compiled step as ``infer``; q_kin at another rate than the
+    model's is resampled to it first (``data.motion.resample_q``) and the ``Motion`` is at the
+    model's rate."""
     q_kin = np.asarray(q_kin, np.float32)
     if q_kin.ndim != 2 or q_kin.shape[1] != 75 or q_kin.shape[0] < 1:
         raise ValueError(f"q_kin: expected shape (T, 75) with T ≥ 1, got {q_kin.shape}")
@@ -218,8 +242,13 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
         raise ValueError(f"betas: expected shape (10,), got {betas.shape}")
     _check_fps(fps)
     params, config = _resolve_params(params, config)
+    model_fps = config.rollout.fps
+    if fps != model_fps:
+        from dnd_jax.data.motion import resample_q
+
+        q_kin = np.asarray(resample_q(q_kin, fps, model_fps), np.float32)
     step = _window_step_motion(config)
     win = config.window
     T = q_kin.shape[0]
     run = lambda sl, first, state: step(params, jnp.asarray(_pad(q_kin[sl], win)), jnp.asarray(betas), state, first)  # noqa: E731
-    return _run_windows(run, T, win, np.ones(T, bool), fps, progress)
+    return _run_windows(run, T, win, np.ones(T, bool), model_fps, progress)

@@ -88,6 +88,32 @@ def test_infer_motion_path(clip):
         dnd_jax.infer_motion(np.zeros((5, 74)), gt["betas"], _params(), config=CFG)
 
 
+def test_infer_motion_other_rate_is_resampled_to_the_models():
+    """The rollout integrates at the model's rate: the same motion given at 60 fps (slerp-
+    upsampled from the 30 fps clip, so every other frame is the clip's own) gives the same
+    physics as at 30 fps, at the model's rate — not a motion played at half speed."""
+    from dnd_jax.data.motion import resample_q
+
+    gt = np.load(SAMPLE / "walk_sample_gt.npz")
+    q30 = gt["q_cam"][:20]
+    q60 = resample_q(q30, 30.0, 60.0)
+    assert q60.shape[0] == 39
+    with jax.enable_x64(False):
+        m30 = dnd_jax.infer_motion(q30, gt["betas"], _params(), fps=30.0, config=CFG)
+        m60 = dnd_jax.infer_motion(q60, gt["betas"], _params(), fps=60.0, config=CFG)
+    assert m60.fps == CFG.rollout.fps == 30.0
+    assert m60.q.shape == m30.q.shape
+    np.testing.assert_allclose(m60.q, m30.q, atol=1e-4)
+
+
+def test_default_intrinsics_fov_across_the_longer_side():
+    from dnd_jax.infer import default_intrinsics
+
+    land, port = default_intrinsics(1920, 1080, 60.0), default_intrinsics(1080, 1920, 60.0)
+    assert land[0, 0] == port[0, 0] == pytest.approx(960.0 / np.tan(np.pi / 6))
+    assert (port[0, 2], port[1, 2]) == (land[1, 2], land[0, 2])
+
+
 @pytest.mark.parametrize("bad, exc, match", [
     (np.zeros((4, 32, 32), np.uint8), ValueError, "rank 4"),
     (np.zeros((4, 32, 32, 4), np.uint8), ValueError, "3 channels"),
