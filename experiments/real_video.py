@@ -8,10 +8,10 @@ camera, 60 fps, no 3D truth; BSD-3-Clause, see its README). Steps:
 
 1. ``frontends.mediapipe.estimate`` on every frame → ``q_kin`` (camera frame) at the clip's rate.
 2. ``q_kin`` resampled to the model's rate (``cfg.rollout.fps``; ``data.motion.resample_q``:
-   60 → 30 fps is every other frame exactly). The rollout integrates at the model's rate
-   whatever rate it is fed, so a 60 fps ``q_kin`` fed as it is plays in slow motion with twice
-   the velocities in its first state; ``infer``/``infer_motion`` do not resample (measured
-   here: ``--no-resample``).
+   60 → 30 fps is every other frame exactly), with the frames and validity of the nearest clip
+   frames for the overlay. The rollout integrates at the model's rate: a 60 fps ``q_kin`` fed
+   as 30 fps plays in slow motion with twice the velocities in its first state
+   (``results/real_video/NOTES.md``: jitter ×2.2, FS ×4 when it was).
 3. ``dnd_jax.infer_motion`` (DyNet, PD controller, physics rollout, motion-only mode) with the
    checkpoint ``--checkpoint`` or, by default, the one ``infer(video, frontend="mediapipe")``
    picks (``infer._resolve_params``: ``assets/checkpoints/mediapipe`` if shipped, else
@@ -48,8 +48,12 @@ frames), ``motion.npz`` (``dnd_jax.export.save_npz`` of the physics motion).
 from __future__ import annotations
 
 import argparse
+import datetime
+import importlib
 import json
 import math
+import os
+import platform
 import time
 from pathlib import Path
 
@@ -139,7 +143,7 @@ def rotation_deg(R) -> float:
 # The frontend's motion as a Motion (for the overlay, the recording and the metrics)
 
 
-def before_motion(q_kin, betas, valid, p_model, fps: float, sites_for_ground=None):
+def before_motion(q_kin, betas, valid, p_model, fps: float):
     """The frontend's motion ``q_kin`` (T, 75) camera frame as a ``Motion`` in the frame of the
     plane fitted under its feet (``ground_and_gravity``; world z up, ground z = 0 below the
     camera's centre). Contact probabilities: the model's ``p_model`` (T, 4); no forces.
@@ -153,7 +157,7 @@ def before_motion(q_kin, betas, valid, p_model, fps: float, sites_for_ground=Non
 
     T = q_kin.shape[0]
     kin = motion_lib.forward_kinematics(q_kin, betas)
-    R, plane, tilt = fm.ground_and_gravity(kin.sites if sites_for_ground is None else sites_for_ground, valid)
+    R, plane, tilt = fm.ground_and_gravity(kin.sites, valid)
     n, d = np.asarray(plane.normal, np.float64), float(plane.offset)
     # world = R x_cam shifted up so the plane passes through z = 0 under the camera (x = y = 0)
     lift = np.array([0.0, 0.0, d / n[2]])
@@ -178,11 +182,9 @@ def compare(q, betas, valid, rate: float, params, cfg):
     frame rotated by the feet plane's ``R`` with that plane (for the before motion the two
     coincide). Returns (after Motion, before Motion, R_feet, planes, tilt, before dict, after
     dict)."""
-    import importlib  # noqa: PLC0415
-
     from dnd_jax import overlay  # noqa: PLC0415
 
-    infer_mod = importlib.import_module("dnd_jax.infer")
+    infer_mod = importlib.import_module("dnd_jax.infer")  # the module (dnd_jax.infer is the function)
     after = infer_mod.infer_motion(q, betas, params, fps=rate, config=cfg).to_numpy().replace(valid=valid)
     before, R_feet, planes, tilt = before_motion(q, betas, valid, after.contact_prob, rate)
     plane_cam, plane_feet = planes
@@ -314,21 +316,6 @@ def markdown(rep: dict) -> str:
                     f"contacts), the inferred camera rotation alone accounts for {_fmt(rot)} mm per frame "
                     "(`rotation_sliding`: the contact projection holds the feet's world velocity for the next "
                     "camera orientation but the rotation of the frame itself still carries them)."]
-    nr = rep.get("no_resample")
-    if nr:
-        lines += [f"## As `infer()` does it: q_kin at {nr['fps']:g} fps into the {rep['model_fps']:g} fps rollout", "",
-                  "| | before | after |", "|---|---|---|"]
-        for label, f in (("jitter abs (mm/frame²)", lambda d: d["jitter"]["abs_mm_per_frame2"]),
-                         ("jitter abs (m/s²)", lambda d: d["jitter"]["abs_m_s2"]),
-                         ("jitter root-relative (mm/frame²)", lambda d: d["jitter"]["rel_mm_per_frame2"]),
-                         ("FS model contacts, own ground (mm)", lambda d: d["feet"]["own"]["FS_model_contacts_mm"]),
-                         ("GP, own ground (mm)", lambda d: d["feet"]["own"]["GP_mm"]),
-                         ("FS model contacts, camera frame + feet plane (mm)",
-                          lambda d: d["feet"]["feet_plane"]["FS_model_contacts_mm"]),
-                         ("GP, camera frame + feet plane (mm)", lambda d: d["feet"]["feet_plane"]["GP_mm"])):
-            lines.append(f"| {label} | {_fmt(f(nr['before']))} | {_fmt(f(nr['after']))} |")
-        lines += ["", "(per-frame numbers at the clip's rate: compare the columns of this table, not with the "
-                  "table above)", ""]
     lines += ["## Verdict", ""] + [f"- {v}" for v in rep["verdict"]] + [""]
     if rep.get("notes"):
         lines += ["## Notes", ""] + [f"- {n}" for n in rep["notes"]] + [""]
@@ -362,14 +349,11 @@ def verdict(rep: dict) -> list[str]:
 
 
 def run(video=DEFAULT_VIDEO, out="results/real_video", checkpoint=None, *, max_frames: int | None = None,
-        fov_deg: float = 60.0, resample: bool = True, overlay_side: int = 640, rrd: bool = True,
+        fov_deg: float = 60.0, overlay_side: int = 640, rrd: bool = True,
         verbose: bool = True) -> dict:
     """The whole experiment (module docstring); writes into ``out`` and returns the report dict."""
-    import importlib  # noqa: PLC0415
-    import platform  # noqa: PLC0415
-
     from dnd_jax import checkpoint as ckpt_lib  # noqa: PLC0415
-    from dnd_jax import export, jaxcache, overlay  # noqa: PLC0415
+    from dnd_jax import export, jaxcache  # noqa: PLC0415
     from dnd_jax import video as video_lib  # noqa: PLC0415
     from dnd_jax.data import motion as motion_lib  # noqa: PLC0415
     from dnd_jax.frontends import mediapipe as fm  # noqa: PLC0415
@@ -400,7 +384,7 @@ def run(video=DEFAULT_VIDEO, out="results/real_video", checkpoint=None, *, max_f
     model_fps = float(cfg.rollout.fps)
 
     # the clip at the model's rate: q_kin resampled, the validity and frames of the nearest frame
-    if resample and abs(clip_fps - model_fps) > 1e-6:
+    if abs(clip_fps - model_fps) > 1e-6:
         q = motion_lib.resample_q(est.q_kin, clip_fps, model_fps)
         i0, w = motion_lib.sample_positions(est.n_frames, clip_fps, model_fps)
         near = np.minimum(i0 + (w > 0.5), est.n_frames - 1)
@@ -415,10 +399,6 @@ def run(video=DEFAULT_VIDEO, out="results/real_video", checkpoint=None, *, max_f
     t_phys = time.time() - t0
     say(f"physics: {t_phys:.1f} s ({after.n_frames} frames at {rate:g} fps)")
     v = valid
-    no_resample = None
-    if rate != clip_fps:  # as infer() does it: q_kin at the clip's rate into the model's rollout
-        *_, b60, a60 = compare(est.q_kin, est.betas, est.valid, clip_fps, params, cfg)
-        no_resample = {"fps": clip_fps, "before": b60, "after": a60}
     lengths, _ = fm.landmark_bone_lengths(est.landmarks, np.flatnonzero(est.valid))
     lm_cv = {n: float(np.std(x) / np.mean(x)) for n, x in lengths.items()}
 
@@ -446,10 +426,8 @@ def run(video=DEFAULT_VIDEO, out="results/real_video", checkpoint=None, *, max_f
                   "(model.estimate_initial_state); image vertical = camera +y (= BlazePose world-landmark "
                   "vertical: those have the camera's axes)")}
 
-    import datetime  # noqa: PLC0415
-
     rep = {"video": str(video), "video_name": video.name, "date": datetime.date.today().isoformat(),
-           "machine": f"{platform.machine()} CPU, {__import__('os').cpu_count()} cores",
+           "machine": f"{platform.machine()} CPU, {os.cpu_count()} cores",
            "checkpoint": ckpt_name, "clip_fps": clip_fps, "model_fps": model_fps, "resampled": bool(rate != clip_fps),
            "rate_compared_fps": rate, "fov_deg": fov_deg, "K": est.K.tolist(), "betas": np.round(est.betas, 3).tolist(),
            "frames": {"total": est.n_frames, "tracked": int(est.valid.sum()), "lost": int((~est.valid).sum()),
@@ -462,7 +440,7 @@ def run(video=DEFAULT_VIDEO, out="results/real_video", checkpoint=None, *, max_f
            "after_vs_before_joints_mm": float(np.mean(np.linalg.norm(after.joints_cam[v] - before.joints_cam[v],
                                                                       axis=-1)) * 1000),
            "contact_prob_mean": np.round(np.asarray(after.contact_prob).mean(0), 3).tolist(),
-           "no_resample": no_resample, "notes": [], "outputs": []}
+           "notes": [], "outputs": []}
     rep["verdict"] = verdict(rep)
 
     # files: the recording and the overlay first (the report lists them)
@@ -494,15 +472,13 @@ def main(argv=None) -> int:
                     help="a checkpoint folder (default: the one infer(frontend='mediapipe') picks)")
     ap.add_argument("--max-frames", type=int, default=None, help="only the first N frames of the clip")
     ap.add_argument("--fov", type=float, default=60.0, help="assumed field of view across the longer side, degrees")
-    ap.add_argument("--no-resample", action="store_true",
-                    help="feed q_kin at the clip's rate, as infer() does (to measure what resampling changes)")
     ap.add_argument("--overlay-side", type=int, default=640, help="longer side of each overlay panel, px")
     ap.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
     args = ap.parse_args(argv)
     if args.max_frames is not None and args.max_frames < 3:
         ap.error(f"--max-frames: expected at least 3 frames, got {args.max_frames}")
     run(args.video, args.out, args.checkpoint, max_frames=args.max_frames, fov_deg=args.fov,
-        resample=not args.no_resample, overlay_side=args.overlay_side, rrd=not args.no_rrd)
+        overlay_side=args.overlay_side, rrd=not args.no_rrd)
     return 0
 
 

@@ -509,14 +509,15 @@ def test_real_video_experiment_writes_its_outputs(real_slice):
 @pytest.mark.skipif(not HAVE_MEDIAPIPE, reason=f"mediapipe is not installed (`{fm.INSTALL_COMMAND}`)")
 def test_infer_mediapipe_on_the_real_clip(shared_dir, real_slice):
     """``infer(frames, frontend="mediapipe")`` end to end on the clip's first 32 frames: a
-    Motion of finite values, the track kept on > 90 % of the frames (after ``real_slice``, so
-    the physics step is compiled once)."""
+    Motion of finite values spanning the slice at its own rate, the track kept on > 90 % of the
+    frames (after ``real_slice``, so the physics step is compiled once)."""
     import dnd_jax
     from dnd_jax import video
 
     frames, fps = video.read_video(shared_dir / VIDEO, max_frames=32)
     m = dnd_jax.infer(frames, fps=fps, frontend="mediapipe").to_numpy()
-    assert m.n_frames == 32 and np.asarray(m.valid).mean() > 0.9
+    assert m.n_frames == int(np.floor((32 - 1) * m.fps / fps + 1e-9)) + 1, (m.n_frames, m.fps)
+    assert np.asarray(m.valid).mean() > 0.9
     for name in ("q", "q_kin", "joints_cam", "joints_world", "trans_world", "contact_prob", "gravity_cam"):
         assert np.all(np.isfinite(getattr(m, name))), name
     assert np.all(m.joints_cam[:, 0, 2] > 1.0)  # in front of the camera
