@@ -3,8 +3,9 @@
     python -m experiments.real_video [--video PATH] [--out DIR] [--checkpoint DIR]
                                      [--max-frames N] [--fov DEG]
 
-Default clip: ``shared/data/video/pose2sim_demo_singleperson_cam01.mp4`` (a real person, static
-camera, 60 fps, no 3D truth; BSD-3-Clause, see its README). Steps:
+Default clip: ``dnd_jax/assets/real_video/pose2sim_demo_singleperson_cam01.mp4``, a copy of
+shared/data/video's (a real person, static camera, 60 fps, no 3D truth; BSD-3-Clause, see its
+README). Steps:
 
 1. ``frontends.mediapipe.estimate`` on every frame → ``q_kin`` (camera frame) at the clip's rate.
 2. ``q_kin`` resampled to the model's rate (``cfg.rollout.fps``; ``data.motion.resample_q``:
@@ -61,7 +62,8 @@ import numpy as np
 
 from dnd_jax import constants as C
 
-DEFAULT_VIDEO = (Path(__file__).resolve().parents[2] / "shared" / "data" / "video"
+# The real clip, bundled (a copy of shared/data/video/'s; its README and licence beside it).
+DEFAULT_VIDEO = (Path(__file__).resolve().parents[1] / "dnd_jax" / "assets" / "real_video"
                  / "pose2sim_demo_singleperson_cam01.mp4")
 CONTACT_M = 0.04           # m: the height rule's threshold (supplement §D)
 P_CONTACT = 0.5            # the model's contact decision at inference (DESIGN §4)
@@ -320,7 +322,7 @@ def markdown(rep: dict) -> str:
     if rep.get("notes"):
         lines += ["## Notes", ""] + [f"- {n}" for n in rep["notes"]] + [""]
     lines += ["Outputs: " + ", ".join(f"`{k}`" for k in rep["outputs"]) + ". Clip: Pose2Sim demo, BSD-3-Clause "
-              "© 2022 perfanalytics (see shared/data/video/README.md).", ""]
+              "© 2022 perfanalytics (see dnd_jax/assets/real_video/README.md).", ""]
     return "\n".join(lines)
 
 

@@ -7,6 +7,7 @@ its output: world landmarks centred at the hips (camera axes) and their image pr
 """
 
 import importlib.util
+from pathlib import Path
 
 import cv2
 import jax
@@ -23,7 +24,9 @@ DEG = np.pi / 180.0
 ROT_TOL_DEG = 2.0   # the issue's bound per joint
 POS_TOL_M = 0.02    # PnP root placement bound
 HAVE_MEDIAPIPE = importlib.util.find_spec("mediapipe") is not None
-VIDEO = "data/video/pose2sim_demo_singleperson_cam01.mp4"
+# The real clip, bundled with the package (a copy of shared/data/video's), so CI needs no shared/.
+VIDEO = (Path(__file__).resolve().parent.parent / "dnd_jax" / "assets" / "real_video"
+         / "pose2sim_demo_singleperson_cam01.mp4")
 
 
 def _fk(mj_model, q):
@@ -340,11 +343,11 @@ def test_intrinsics_field_of_view_spans_the_longer_side():
 
 
 @pytest.mark.skipif(not HAVE_MEDIAPIPE, reason=f"mediapipe is not installed (`{fm.INSTALL_COMMAND}`)")
-def test_real_video_smoke(shared_dir):
+def test_real_video_smoke():
     """The real clip, 30 frames at 480 px: tracked, plausible body, in front of the camera."""
     from dnd_jax import video
 
-    frames, fps = video.read_video(shared_dir / VIDEO, max_frames=30)
+    frames, fps = video.read_video(VIDEO, max_frames=30)
     res = fm.estimate(frames, max_side=480, fps=fps)
     assert res.q_kin.shape == (30, C.NQ) and np.all(np.isfinite(res.q_kin))
     assert res.valid.mean() >= 0.9
@@ -465,12 +468,12 @@ def test_real_video_report_measures():
 
 
 @pytest.fixture(scope="module")
-def real_slice(shared_dir, tmp_path_factory):
+def real_slice(tmp_path_factory):
     """experiments.real_video.run on the clip's first 48 frames (0.8 s at 60 fps → 24 at 30)."""
     from experiments import real_video as rv
 
     out = tmp_path_factory.mktemp("real_video")
-    rep = rv.run(shared_dir / VIDEO, out, max_frames=48, overlay_side=160, verbose=False)
+    rep = rv.run(VIDEO, out, max_frames=48, overlay_side=160, verbose=False)
     return rep, out
 
 
@@ -507,14 +510,14 @@ def test_real_video_experiment_writes_its_outputs(real_slice):
 
 
 @pytest.mark.skipif(not HAVE_MEDIAPIPE, reason=f"mediapipe is not installed (`{fm.INSTALL_COMMAND}`)")
-def test_infer_mediapipe_on_the_real_clip(shared_dir, real_slice):
+def test_infer_mediapipe_on_the_real_clip(real_slice):
     """``infer(frames, frontend="mediapipe")`` end to end on the clip's first 32 frames: a
     Motion of finite values spanning the slice at its own rate, the track kept on > 90 % of the
     frames (after ``real_slice``, so the physics step is compiled once)."""
     import dnd_jax
     from dnd_jax import video
 
-    frames, fps = video.read_video(shared_dir / VIDEO, max_frames=32)
+    frames, fps = video.read_video(VIDEO, max_frames=32)
     m = dnd_jax.infer(frames, fps=fps, frontend="mediapipe").to_numpy()
     assert m.n_frames == int(np.floor((32 - 1) * m.fps / fps + 1e-9)) + 1, (m.n_frames, m.fps)
     assert np.asarray(m.valid).mean() > 0.9
