@@ -69,11 +69,17 @@ def test_evaluate_cli_with_both_inputs(test_split, trained_ckpt, tmp_path):
     W = ws.window
     assert kin.q_kin.shape == (len(ws), W, 75) and kin.betas.shape == (len(ws), 10)
     assert kin.joints.shape == (len(ws), W, 24, 3) and np.all(np.isfinite(kin.q_kin))
-    # The same numbers as model.kinematics on one window.
+    # The same numbers as model.kinematics on one window (batched vs alone: float32 rounding,
+    # which HybrIK amplifies in the Euler angles of the untrained backbone's crumpled skeleton,
+    # so rotations are compared as matrices).
+    from dnd_jax import ik
     from dnd_jax import model as model_lib
 
-    q0 = jax.jit(lambda c, b, K: model_lib.kinematics(params, cfg, c, b, K)[0])(ws.crops[1], ws.boxes[1], ws.K[1])
-    np.testing.assert_allclose(kin.q_kin[1], np.asarray(q0), atol=1e-5)
+    q0, _, j0, _, _ = jax.jit(lambda c, b, K: model_lib.kinematics(params, cfg, c, b, K))(
+        ws.crops[1], ws.boxes[1], ws.K[1])
+    np.testing.assert_allclose(kin.joints[1], np.asarray(j0), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ik.q_to_rotations(kin.q_kin[1])), np.asarray(ik.q_to_rotations(q0)),
+                               atol=2e-3)
     cli.main(["--data", str(data), "--checkpoint", str(trained_ckpt), "--out", str(tmp_path / "r")])
     res = json.loads((tmp_path / "r" / "results.json").read_text())
     assert res["inputs"] == ["noisy-gt", "backbone"]  # auto: crops of 64 px and a trained backbone
