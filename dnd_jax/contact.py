@@ -31,21 +31,22 @@ shapes); contact j's box half-width is ``ε_j = ε / max(b̂_j, b_min)``. At b̂
 paper's constraint; as b̂_j → 0 the box widens to ε / b_min (10 m/s at the default b_min =
 1e-3), which no realistic motion reaches, so the row is inactive. For b̂ ∈ (0, 1) the box is
 finite and, where it binds, ∂x*/∂b̂_j flows through the bound u_j = ε_j(b̂_j) by the QP's
-KKT-based VJP (``dnd_jax.qp``). With hard b̂ ∈ {0, 1} this is exactly the paper's rule.
+KKT-based VJP (``dnd_jax.boxqp``; ``dnd_jax.qp`` with ``solver="admm"``). With hard
+b̂ ∈ {0, 1} this is exactly the paper's rule.
 
 **Solved in the rows' space** (``ContactQPConfig.solver = "box"``, the default). The QP has 78
 variables but only m = 3 n_c = 12 rows, and its only constraints are the box on A x, so it is
 exactly the 12-variable box QP of ``dnd_jax.boxqp`` (its docstring derives it):
 
-    S = A W⁻¹ Aᵀ (m, m),  c = A x',   y = argmin (B) of (S, c, l, u),
-    x* = x' + W⁻¹ Aᵀ y,          A x* = the in-contact points' world velocities.
+    S = A W⁻¹ Aᵀ (m, m),   c = A x',   y = argmin (B) of (S, c, l, u),
+    x* = x' + W⁻¹ Aᵀ y,    A x* = c + S y: the contact points' world velocities.
 
 With the mass metric W⁻¹ Aᵀ = [m_tot M⁻¹ A_qᵀ; A_tᵀ] (A_q, A_t: the q̇ and q̇_trans columns)
 costs two triangular solves with the Cholesky factor of M, which the rollout already has from
 Eq. 9 (``M_chol``). S is only positive semidefinite if two rows coincide (two sites on one
 spot); ``dnd_jax.boxqp`` factorises with a tiny regulariser and refines against S itself.
-``solver = "admm"`` solves the full 78-variable QP with ``dnd_jax.qp``
-instead (Ruiz + ADMM + polish): the same solution, kept for comparison.
+``solver = "admm"`` solves the full 78-variable QP with ``dnd_jax.qp`` instead (Ruiz + ADMM +
+polish): the same solution, kept for comparison.
 """
 
 from __future__ import annotations

@@ -450,7 +450,9 @@ def test_bad_inputs_raise(body):
 
 def test_rollout_qps_match_qpsolvers(body):
     """The constrained-update QPs of a real rollout (its states, Jacobians, camera and contacts)
-    solved by ``dnd_jax.qp.solve_qp`` equal two ``qpsolvers`` backends (float64)."""
+    solved by ``dnd_jax.qp.solve_qp`` (the general solver) and by ``contact.project`` (the
+    rollout's own: the 12-variable box QP, ``dnd_jax.boxqp``) equal two ``qpsolvers`` backends
+    (float64; the box path to 1e-8), and the projection's A x* is the rows' product."""
     import qpsolvers
 
     from dnd_jax import contact
@@ -460,6 +462,8 @@ def test_rollout_qps_match_qpsolvers(body):
     _, out = _run(CFG_QP)(body, inp, st, jax.random.PRNGKey(1))
     quant = jax.jit(lambda q, qd: dynamics.quantities(body, q, qd))
     solve = jax.jit(lambda *a: solve_qp(*a, iters=CFG_QP.qp_cfg.iters))
+    project = jax.jit(lambda j, h, R_, v, vt, b_, M: contact.project(j, h, R_, v, vt, b_, 1.0 / FPS, M,
+                                                                     CFG_QP.qp_cfg))
     rng = np.random.default_rng(0)
     checked = 0
     for t in (1, 4, 7, 10, 13):
@@ -472,6 +476,10 @@ def test_rollout_qps_match_qpsolvers(body):
             Qs.jac_site, jnp.asarray(height), out.R_cam[t + 1], jnp.asarray(qd_free), jnp.asarray(qdt_free),
             out.contact_weight[t], 1.0 / FPS, Qs.M, CFG_QP.qp_cfg))
         x = np.asarray(solve(Q, c, A, l, u))
+        pr = project(Qs.jac_site, jnp.asarray(height), out.R_cam[t + 1], jnp.asarray(qd_free),
+                     jnp.asarray(qdt_free), out.contact_weight[t], Qs.M)
+        x_box = np.concatenate([np.asarray(pr.qd), np.asarray(pr.qd_trans)])
+        np.testing.assert_allclose(np.asarray(pr.vel_world).reshape(-1), A @ x_box, atol=1e-12)
         fin = np.isfinite(u)
         G = np.vstack([A[fin], -A[np.isfinite(l)]])
         h = np.concatenate([u[fin], -l[np.isfinite(l)]])
@@ -480,6 +488,8 @@ def test_rollout_qps_match_qpsolvers(body):
             assert ref is not None, f"{solver} found no solution at frame {t}"
             err = np.linalg.norm(x - ref) / max(np.linalg.norm(ref), 1e-12)
             assert err <= 1e-5, f"frame {t}, {solver}: relative error {err:.2e}"
+            err = np.linalg.norm(x_box - ref) / max(np.linalg.norm(ref), 1e-12)
+            assert err <= 1e-8, f"frame {t}, {solver}, box QP: relative error {err:.2e}"
         checked += 1
         assert np.any(np.abs(A @ x - np.clip(A @ x, l, u)) < 1e-9)  # feasible
     assert checked == 5
