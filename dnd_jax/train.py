@@ -16,7 +16,7 @@ Noise of the dynamics stage's input (``make_q_kin``), σ scaled by ``noise_scale
 - ``"mediapipe"``: the measured error of our MediaPipe frontend
   (``frontends.mediapipe.q_sigmas``, from ``frontends/mediapipe_noise.json``), per entry of q
   (75: root translation per axis, every joint's three Euler angles). That error is mostly slow
-  (lag-1 autocorrelation 0.4–0.9 in the file), so it is drawn as a per-window constant offset
+  (the file's lag-1 autocorrelations: median 0.62, 10–90 % 0.38–0.87), so it is drawn as a per-window constant offset
   plus white per-frame jitter, ``q̃_t = q_t + σ_slow ε₀ + σ_jitter ε_t`` (ε standard normal, ε₀
   one draw per window), with ``σ_jitter`` the file's "jitter" part and
   ``σ_slow = sqrt(σ_total² − σ_jitter²)``: each frame's error has the file's total σ and the
@@ -29,6 +29,13 @@ Losses of the dynamics stage, per window, weights in ``TrainConfig``:
     Ltrans = |q_trans − q̂_trans|₁ (world)                                (Eq. 19)
     Lcon   = BCE(p, contact labels of §D)                                (Eq. 20)
     Lreg   = ‖η / (m g)‖² + H(p)  (entropy, pushes p to 0 or 1)           (Eq. 21)
+
+The loop (``fit``, both stages): orbax checkpoints every epoch; ``--resume`` continues with the
+data order (one ``rng.permutation`` per epoch, replayed) and the step keys
+(``fold_in(fold_in(key(seed), epoch), step)``) of an uninterrupted run, so a resumed run ends
+where an uninterrupted one does (``tests/test_train_backbone.py``); best-on-validation kept in
+``best/``, the last in ``last/``, each with ``training.json`` (which subtrees were trained in its
+history: ``trained_parts``); ``metrics.jsonl`` with ``train/…`` and ``val/…`` keys.
 
 Data parallel: a ``Mesh`` over all local devices with one axis ``"data"``; the batch is sharded
 along it and the parameters and optimiser state are replicated, so XLA inserts the gradient
