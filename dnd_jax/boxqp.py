@@ -44,9 +44,11 @@ y = S⁻¹ (z − c) by one Cholesky of S. Each of ``iters`` steps (a ``lax.fori
 
 Every iterate is feasible and the cost never increases, so a step budget that runs out leaves
 a feasible, suboptimal point, never an infeasible one. At the solution y is that of (A1) for
-the final 𝓦: exact to rounding. For the contact problems (m = 12) the method needs at most
-14 steps on 400 random contact states and fewer on the rollout's own (``tests/test_boxqp.py``
-counts them); the default ``iters = 16`` keeps a margin. ``BoxQPInfo.residual`` is the natural
+the final 𝓦: exact to rounding. On 2000 random contact states (random poses, cameras, soft
+and hard contacts, points below the ground) every problem reached (K) within 20 steps with the
+mass metric and 24 with the identity metric (99 % within 12 / 16); hence the default
+``iters = 24``. ``tests/test_boxqp.py`` checks convergence at the default and non-convergence
+at 2 steps. ``BoxQPInfo.residual`` is the natural
 residual ``‖z − Π(z − κ ∘ y)‖∞`` (κ = diag(S)), zero iff (K) holds. (The faster primal-dual
 active-set / semismooth-Newton iteration, all rows switched at once, cycles on ~40 % of these
 problems: their S is far from an M-matrix.)
