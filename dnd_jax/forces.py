@@ -110,6 +110,27 @@ def contact_torque(jac_site, b, lam):
     return jnp.einsum("jkv,j,jk->v", jac_site, b, lam)
 
 
+def stable_pd(kp, kd, q_target, q, qd, dt):
+    """Eq. 8 evaluated at the next state (stable PD, Tan, Liu & Turk 2011), inertia-scaled gains.
+
+    The PD acceleration of each dof is taken at the step's end, ``a = kp ⊙ (q̃ − q_{t+1}) −
+    kd ⊙ q̇_{t+1}`` with ``q̇_{t+1} = q̇ + a dt`` and ``q_{t+1} = q + q̇_{t+1} dt`` (the semi-implicit
+    Euler of Eq. 11–13); solving for a gives ``a = (e + M⁻¹ r) / s`` with
+
+        e = kp ⊙ (q̃ − q − dt q̇) − kd ⊙ q̇,      s = 1 + dt kd + dt² kp          (per dof)
+
+    and r every other generalized force. ``rollout.step`` forms ``M e`` as the PD torque, solves
+    Eq. 9 and divides q̈ by s. Why: the explicit form is stable only inside 0 < kd dt < 2,
+    kp dt² < 4 − 2 kd dt (the closed loop ``q̈ = −kp q − kd q̇`` under Eq. 11–13); the trained PD
+    controller left it at the toes (kd dt ≈ 1.9, kp dt² ≈ 0.6 on a real clip: a pole at −1.23,
+    the toe joints spun up within a window). The implicit form has det = 1/s < 1 and trace
+    (2 + kd dt)/s < 1 + 1/s for every kp, kd > 0: stable for all gains.
+
+    kp, kd, q_target, q, qd (nv,) → e (nv,), s (nv,)."""
+    e = kp * (q_target - q - dt * qd) - kd * qd
+    return e, 1.0 + dt * kd + dt * dt * kp
+
+
 def attentive_target(attn_row, q_kin):
     """Eq. 7: ``q̃_{t+1} = Σ_j w[t+1, j] q_kin[j]``.  attn_row (T,), q_kin (T, nv) → (nv,)."""
     return attn_row @ q_kin

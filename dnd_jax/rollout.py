@@ -3,8 +3,9 @@
 One step (camera frame unless marked; DESIGN.md §4):
 
 1. dynamics quantities at (q_t, q̇_t) through MJX: M, h_c, COM and contact Jacobians;
-2. forces: PD torque with the attentive target (Eq. 7–8), gravity (Eq. 4), inertial force of
-   the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
+2. forces: PD torque with the attentive target (Eq. 7–8; by default evaluated at the next state,
+   ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
+   inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
 3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` by Cholesky (Eq. 9);
 4. camera orientation ``R_cam ← exp(−[ω_ine dt]) R_cam``;
 5. trajectory forward dynamics ``q̈_trans = R_camᵀ (η + ĥ_grf[0:3] − h_g[0:3]) / m`` (Eq. 10,
@@ -53,6 +54,7 @@ class RolloutConfig:
     grad_truncate: int = struct.field(pytree_node=False, default=0)    # stop gradients every K steps
     mode: str = struct.field(pytree_node=False, default="dynamics")    # dynamics | acc | vel
     gain_scaling: str = struct.field(pytree_node=False, default="inertia")  # inertia | torque (Eq. 8 as printed)
+    pd: str = struct.field(pytree_node=False, default="implicit")  # implicit (stable PD) | explicit (inertia gains)
 
     @property
     def dt(self) -> float:
@@ -167,8 +169,13 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     h_grf = forces.contact_torque(Qs.jac_site, b, lam)
     h_g = forces.gravity_torque(Qs.jac_com, Qs.mass, g)
     q_target = forces.attentive_target(x["attn_row"], q_kin)
-    tau = forces.pd_torque(x["kp"], x["kd"], x["alpha"], q_target, q, qd, h_c,
-                           Qs.M if cfg.gain_scaling == "inertia" else None)
+    implicit = cfg.pd == "implicit" and cfg.gain_scaling == "inertia" and cfg.mode == "dynamics"
+    if implicit:  # Eq. 8 at the next state (forces.stable_pd): PD torque M e now, q̈ / s below
+        e, s_pd = forces.stable_pd(x["kp"], x["kd"], q_target, q, qd, dt)
+        tau = Qs.M @ e + x["alpha"] + h_c
+    else:
+        tau = forces.pd_torque(x["kp"], x["kd"], x["alpha"], q_target, q, qd, h_c,
+                               Qs.M if cfg.gain_scaling == "inertia" else None)
     tau = tau.at[0:6].add(x["root_force"])
     if cfg.ifc:
         com_vel = jnp.einsum("bkv,v->bk", Qs.jac_com, qd)
@@ -184,6 +191,9 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         rhs = tau + h_grf - h_g - h_c + inertial  # Eq. 9
         M_chol, _ = jsl.cho_factor(Qs.M, lower=True)  # reused by the constrained update
         qdd = jsl.cho_solve((M_chol, True), rhs)
+        if implicit:
+            qdd = qdd / s_pd
+            tau = tau - Qs.M @ ((s_pd - 1.0) * qdd)  # the PD torque applied: M (e − (s − 1) q̈)
         qd_new = qd + qdd * dt  # Eq. 11
     elif cfg.mode == "acc":
         qd_new = qd + x["qdd"] * dt
@@ -226,6 +236,8 @@ def rollout(body: Body, inputs: RolloutInputs, init: RolloutState, cfg: RolloutC
     ``key`` is needed for ``contact_mode="gumbel"`` (one Gumbel draw per substep)."""
     if cfg.gain_scaling not in ("inertia", "torque"):
         raise ValueError(f"cfg.gain_scaling: expected 'inertia' or 'torque', got {cfg.gain_scaling!r}")
+    if cfg.pd not in ("implicit", "explicit"):
+        raise ValueError(f"cfg.pd: expected 'implicit' or 'explicit', got {cfg.pd!r}")
     if cfg.mode not in MODES:
         raise ValueError(f"cfg.mode: expected one of {MODES}, got {cfg.mode!r}")
     if cfg.contact_mode not in forces.CONTACT_MODES:

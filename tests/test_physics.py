@@ -99,8 +99,14 @@ def test_free_fall_at_g(body):
     np.testing.assert_allclose(np.asarray(out.q)[:, 3:], np.tile(q0[3:], (T_FREE, 1)), atol=1e-9)
 
 
-def test_rollout_matches_mujoco_c(body):
-    """Same generalized forces, same integrator: our rollout equals MuJoCo C's mj_step (float64)."""
+@pytest.mark.parametrize("pd", ["implicit", pytest.param("explicit", marks=pytest.mark.slow)])
+def test_rollout_matches_mujoco_c(body, pd):
+    """Same generalized forces, same integrator: our rollout equals MuJoCo C's mj_step (float64).
+
+    ``pd="implicit"`` (the default, ``forces.stable_pd``): the C reference solves the PD at the
+    next state itself, q̈ = (e + M⁻¹ (α + h_c − qfrc_bias)) / s with C's M and bias, and applies
+    τ = M (e − (s − 1) q̈) + α + h_c; mj_step must then reproduce that q̈."""
+    cfg = CFG_FREE.replace(pd=pd)
     rng = np.random.default_rng(3)
     q0 = np.asarray(B.standing_q(body)) + rng.normal(size=75) * 0.1
     qd0 = rng.normal(size=75) * 0.3
@@ -118,18 +124,26 @@ def test_rollout_matches_mujoco_c(body):
     attn = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
     g = rng.normal(size=(T_FREE, 3))
     inp = _inputs(T_FREE, g=g, kp=kp, kd=kd, alpha=alpha, q_kin=q_kin, attn=attn)
-    _, out = _run(CFG_FREE)(body, inp, R.initial_state(q0, qd0, q0[:3], np.eye(3)), None)
+    _, out = _run(cfg)(body, inp, R.initial_state(q0, qd0, q0[:3], np.eye(3)), None)
 
+    dt = cfg.dt
     qs = []
     for t in range(T_FREE):
         qs.append(_c_state(mj, d)[0])
         g_t = 9.81 * g[t] / np.linalg.norm(g[t])
         mj.opt.gravity[:] = g_t
         target = attn[min(t + 1, T_FREE - 1)] @ q_kin
-        for _ in range(CFG_FREE.substeps):
+        for _ in range(cfg.substeps):
             q, qd = _c_state(mj, d)
             h_c = _c_bias(mj, d, np.zeros(3))
-            tau = _c_full_m(mj, d) @ (kp[t] * (target - q) - kd[t] * qd) + alpha[t] + h_c
+            M = _c_full_m(mj, d)
+            if pd == "implicit":
+                e = kp[t] * (target - q - dt * qd) - kd[t] * qd
+                s_pd = 1.0 + dt * kd[t] + dt * dt * kp[t]
+                qdd = (e + np.linalg.solve(M, alpha[t] + h_c - _c_bias(mj, d, g_t))) / s_pd
+                tau = M @ (e - (s_pd - 1.0) * qdd) + alpha[t] + h_c
+            else:
+                tau = M @ (kp[t] * (target - q) - kd[t] * qd) + alpha[t] + h_c
             d.qfrc_applied[:] = B.paper_to_qpos(tau)
             mujoco.mj_step(mj, d)
     np.testing.assert_allclose(np.asarray(out.q), np.array(qs), atol=1e-6, rtol=0)

@@ -407,7 +407,12 @@ def mujoco_c_rollout(mj_model, inputs: RolloutInputs, init: RolloutState,
             h_c = Qs.h_c
             h_grf = f_b @ Js                                      # Eq. 5–6
             h_g = -(Qs.mass[:, None] * g).reshape(-1) @ Jc        # Eq. 4
-            e = x.kp[t] * (x.target[t] - q) - x.kd[t] * qd        # Eq. 8
+            implicit = cfg.pd == "implicit" and cfg.gain_scaling == "inertia" and cfg.mode == "dynamics"
+            if implicit:                                          # Eq. 8 at the next state
+                e = x.kp[t] * (x.target[t] - q - dt * qd) - x.kd[t] * qd
+                s_pd = 1.0 + dt * x.kd[t] + dt * dt * x.kp[t]
+            else:
+                e = x.kp[t] * (x.target[t] - q) - x.kd[t] * qd    # Eq. 8
             tau = (Qs.M @ e if cfg.gain_scaling == "inertia" else e) + x.alpha[t] + h_c
             tau = tau + x.root_force[t]
             if cfg.ifc:
@@ -420,6 +425,8 @@ def mujoco_c_rollout(mj_model, inputs: RolloutInputs, init: RolloutState,
                 rhs = tau + h_grf - h_g - h_c + inertial          # Eq. 9
                 qdd = scipy.linalg.cho_solve(scipy.linalg.cho_factor(Qs.M, lower=True, check_finite=False),
                                              rhs, check_finite=False)
+                if implicit:
+                    qdd = qdd / s_pd
                 qd_new = qd + qdd * dt                            # Eq. 11
             elif cfg.mode == "acc":
                 qd_new = qd + x.qdd[t] * dt

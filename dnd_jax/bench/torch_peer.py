@@ -99,7 +99,12 @@ def torch_rollout(mj_model, inputs: RolloutInputs, init: RolloutState,
             jac_com, jacr_com, jac_site = _t(Qs.jac_com), _t(Qs.jacr_com), _t(Qs.jac_site)
             h_grf = f_b @ jac_site.reshape(nc * 3, nv)                                # Eq. 5–6
             h_g = -(mass[:, None] * g).reshape(-1) @ jac_com.reshape(nb * 3, nv)       # Eq. 4
-            e = xt["kp"][t] * (xt["target"][t] - q) - xt["kd"][t] * qd                 # Eq. 7–8
+            implicit = cfg.pd == "implicit" and cfg.gain_scaling == "inertia" and cfg.mode == "dynamics"
+            if implicit:                                                               # Eq. 8, next state
+                e = xt["kp"][t] * (xt["target"][t] - q - dt * qd) - xt["kd"][t] * qd
+                s_pd = 1.0 + dt * xt["kd"][t] + dt * dt * xt["kp"][t]
+            else:
+                e = xt["kp"][t] * (xt["target"][t] - q) - xt["kd"][t] * qd             # Eq. 7–8
             tau = (M @ e if cfg.gain_scaling == "inertia" else e) + xt["alpha"][t] + h_c + xt["root_force"][t]
             if cfg.ifc:
                 inertial = inertial_force_torch(jac_com, jacr_com, mass, _t(Qs.com), _t(Qs.inertia), qd,
@@ -112,6 +117,8 @@ def torch_rollout(mj_model, inputs: RolloutInputs, init: RolloutState,
                 rhs = tau + h_grf - h_g - h_c + inertial                               # Eq. 9
                 L = torch.linalg.cholesky(M)
                 qdd = torch.cholesky_solve(rhs[:, None], L)[:, 0]
+                if implicit:
+                    qdd = qdd / s_pd
                 qd_new = qd + qdd * dt                                                 # Eq. 11
             elif cfg.mode == "acc":
                 qd_new = qd + xt["qdd"][t] * dt
