@@ -171,6 +171,7 @@ class Projection(NamedTuple):
     qd: jax.Array         # (nv,)    q̇*, camera frame
     qd_trans: jax.Array   # (3,)     q̇*_trans, world
     vel_world: jax.Array  # (nc, 3)  A_j x*: the contact points' world velocities after the update
+    impulse: jax.Array    # (nc, 3)  y_j: the multipliers, W (x* − x') = Σ_j A_jᵀ y_j (world axes, m/s)
 
 
 def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
@@ -189,10 +190,24 @@ def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
         Q = _metric(M, nv, jac_site.dtype, cfg)
         lo, hi = _bounds(height, b, dt, cfg)
         x = solve_qp(Q, -Q @ x0, A, lo.reshape(-1), hi.reshape(-1), iters=cfg.iters)
+        # x* − x' = W⁻¹ Aᵀ y, so A (x* − x') = S y with S = A W⁻¹ Aᵀ (full row rank A).
+        y = jnp.linalg.solve(A @ jnp.linalg.solve(Q, A.T), A @ (x - x0))
     else:
         WiAt = _metric_inv_rows(A, M, M_chol, nv, cfg)  # (n, m)
         S = A @ WiAt                                     # (m, m)
         lo, hi = _bounds(height, b, dt, cfg)
         y = solve_box_qp(S, A @ x0, lo.reshape(-1), hi.reshape(-1), iters=cfg.box_iters)
         x = x0 + WiAt @ y
-    return Projection(qd=x[:nv], qd_trans=x[nv:], vel_world=(A @ x).reshape(nc, 3))
+    return Projection(qd=x[:nv], qd_trans=x[nv:], vel_world=(A @ x).reshape(nc, 3), impulse=y.reshape(nc, 3))
+
+
+def constraint_force(impulse, total_mass, dt):
+    """The contact projection's reaction as world forces at the contact points (N).  (nc, 3) → (nc, 3).
+
+    With the kinetic-energy metric W = blockdiag(M, m I₃)/m (``weight="mass"``), the update
+    W (x* − x') = Σ_j A_jᵀ y_j reads M Δq̇ = Σ_j (J_j − S)ᵀ R_cam (m y_j) and m Δq̇_trans =
+    Σ_j m y_j: the impulse of a world force m y_j at contact point j, applied over one step.
+    So F_j = m y_j / dt is the constraint force that holds the in-contact points (Gauss's
+    principle); DyNet's λ (Eq. 5) plus F_j is the whole ground reaction the motion implies.
+    Only physical for the mass metric (with ``"identity"`` the multipliers weigh dofs alike)."""
+    return impulse * (total_mass / dt)

@@ -179,6 +179,7 @@ def model_row(params, cfg: model_lib.ModelConfig, ws, tc=train_lib.TrainConfig()
         if keep_outputs:
             kept.append({"clip": str(ws.clip[seq[0]]), "camera": int(ws.camera[seq[0]]),
                          "force_world": cat(lambda o: o.rollout.contact_force_world),
+                         "constraint_force_world": cat(lambda o: o.rollout.constraint_force_world),
                          "weight_N": float(body_lib.load(kin.betas[seq[0]].astype(np.float64)).mj_model.body_mass.sum()
                                            * C.GRAVITY),
                          "contacts_gt": np.concatenate(ws.contacts[seq]), "p": cat(lambda o: o.p)})
@@ -193,14 +194,13 @@ def plot_contact_forces(seq_out: dict, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    f = seq_out["force_world"][..., 2]  # (T, 4): L_toe, R_toe, L_heel, R_heel
-    left = f[:, C.CONTACT_SITES.index("L_toe")] + f[:, C.CONTACT_SITES.index("L_heel")]
-    right = f[:, C.CONTACT_SITES.index("R_toe")] + f[:, C.CONTACT_SITES.index("R_heel")]
     w = seq_out["weight_N"]
-    t = np.arange(f.shape[0]) / 30.0
     fig, ax = plt.subplots(figsize=(7, 3))
-    ax.plot(t, left / w, label="left foot")
-    ax.plot(t, right / w, label="right foot")
+    for key, style, what in (("total", "-", "λ + reaction"), ("network", ":", "λ only")):
+        feet = foot_forces(seq_out, key)
+        t = np.arange(feet["left"].shape[0]) / 30.0
+        ax.plot(t, feet["left"] / w, "C0" + style, label=f"left foot, {what}")
+        ax.plot(t, feet["right"] / w, "C1" + style, label=f"right foot, {what}")
     ax.axhline(1.0, color="k", ls="--", lw=0.8, label="body weight")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("vertical force / body weight")
@@ -213,15 +213,33 @@ def plot_contact_forces(seq_out: dict, path) -> Path:
     return path
 
 
-def stance_force_ratio(seq_out: dict) -> dict:
-    """Mean vertical force of each foot over its ground-truth stance frames, in body weights."""
+FEET = {"left": ("L_toe", "L_heel"), "right": ("R_toe", "R_heel")}
+
+
+def foot_forces(seq_out: dict, which: str = "total") -> dict:
+    """Vertical world force on each foot (toe + heel sites), N, per frame → {"left", "right"}: (T,).
+
+    ``which="network"``: DyNet's b̂ λ (Eq. 5, what the paper's Fig. 3 plots); ``"total"``: plus
+    the contact projection's reaction (``contact.constraint_force``), i.e. the whole ground
+    force the physical motion implies (outputs without it count it as zero)."""
     f = seq_out["force_world"][..., 2]
+    if which == "total" and "constraint_force_world" in seq_out:
+        f = f + seq_out["constraint_force_world"][..., 2]
+    elif which not in ("total", "network"):
+        raise ValueError(f"which: expected 'total' or 'network', got {which!r}")
+    return {side: f[:, C.CONTACT_SITES.index(toe)] + f[:, C.CONTACT_SITES.index(heel)]
+            for side, (toe, heel) in FEET.items()}
+
+
+def stance_force_ratio(seq_out: dict, which: str = "total") -> dict:
+    """Mean vertical force of each foot over its ground-truth stance frames, in body weights
+    (``which`` as in ``foot_forces``)."""
     lab = seq_out["contacts_gt"]
+    feet = foot_forces(seq_out, which)
     res = {}
-    for side, (toe, heel) in {"left": ("L_toe", "L_heel"), "right": ("R_toe", "R_heel")}.items():
-        i, j = C.CONTACT_SITES.index(toe), C.CONTACT_SITES.index(heel)
-        stance = lab[:, i] | lab[:, j]
-        res[side] = float((f[stance, i] + f[stance, j]).mean() / seq_out["weight_N"]) if stance.any() else float("nan")
+    for side, (toe, heel) in FEET.items():
+        stance = lab[:, C.CONTACT_SITES.index(toe)] | lab[:, C.CONTACT_SITES.index(heel)]
+        res[side] = float(feet[side][stance].mean() / seq_out["weight_N"]) if stance.any() else float("nan")
     return res
 
 

@@ -131,6 +131,7 @@ class RolloutOutputs:
     joints_world: jax.Array  # (T, 24, 3)
     contact_pos_world: jax.Array  # (T, 4, 3) contact sites in the world
     contact_vel_world: jax.Array  # (T, 4, 3) their world velocity after the update, A_j x* (Eq. 15)
+    constraint_force_world: jax.Array  # (T, 4, 3) the projection's reaction at each site, N (contact.constraint_force)
 
 
 def _check_inputs(inputs: RolloutInputs, state: RolloutState):
@@ -210,12 +211,14 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         qd_trans_new = R_next.T @ qd_new[C.ROOT_TRANS]
     sites_world = contact.world_points(Qs.site_pos, q[C.ROOT_TRANS], state.q_trans, R_cam)
     if cfg.qp:  # Eq. 15; the projection also returns the points' world velocities A x*
-        qd_new, qd_trans_new, vel_world = contact.project(
+        qd_new, qd_trans_new, vel_world, impulse = contact.project(
             Qs.jac_site, sites_world[:, 2], R_next, qd_new, qd_trans_new, b, dt, Qs.M, cfg.qp_cfg,
             M_chol=M_chol)
+        f_qp = contact.constraint_force(impulse, jnp.sum(Qs.mass), dt)
     else:
         rows = contact.world_velocity_rows(Qs.jac_site, R_next)  # (nc, 3, nv + 3)
         vel_world = rows @ jnp.concatenate([qd_new, qd_trans_new])
+        f_qp = jnp.zeros_like(sites_world)
     new = RolloutState(q=q + qd_new * dt, qd=qd_new, q_trans=state.q_trans + qd_trans_new * dt,
                        qd_trans=qd_trans_new, R_cam=R_next)  # Eq. 13–14
     new = jax.tree_util.tree_map(lambda a, ref: a.astype(ref.dtype), new, state)  # the carry's dtype
@@ -224,7 +227,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     rec = dict(q=q, qd=qd, q_trans=state.q_trans, qd_trans=state.qd_trans, R_cam=R_cam,
                contact_weight=b, contact_force=f_b, contact_force_world=f_b @ R_cam,
                torque=tau, joints_cam=Qs.joints, joints_world=joints_world,
-               contact_pos_world=sites_world, contact_vel_world=vel_world)
+               contact_pos_world=sites_world, contact_vel_world=vel_world, constraint_force_world=f_qp)
     return new, rec
 
 

@@ -84,10 +84,13 @@ def main(argv=None) -> None:
             results["force_input"] = name
     args.out.mkdir(parents=True, exist_ok=True)
     ev.plot_contact_forces(walk, args.out / "contact_forces.png")
-    results |= {"stance_force_over_weight": ev.stance_force_ratio(walk), "force_clip": walk["clip"]}
+    results |= {"stance_force_over_weight": ev.stance_force_ratio(walk, "total"),
+                "stance_force_over_weight_network": ev.stance_force_ratio(walk, "network"),
+                "force_clip": walk["clip"]}
     ev.write_report(results, args.out)
     print((args.out / "results.md").read_text())
-    print("stance force / body weight:", results["stance_force_over_weight"])
+    print("stance force / body weight (λ + reaction):", results["stance_force_over_weight"],
+          "(λ only):", results["stance_force_over_weight_network"])
 
 
 if __name__ == "__main__":

@@ -108,6 +108,10 @@ def test_box_and_admm_solvers_agree(states, projections):
     admm = projections("mass", "admm")(*_args(states))
     np.testing.assert_allclose(np.asarray(admm.qd), np.asarray(box.qd), atol=1e-6)
     np.testing.assert_allclose(np.asarray(admm.vel_world), np.asarray(box.vel_world), atol=1e-6)
+    # The multipliers are unique (strictly convex, A of full row rank): the box solver's y and the
+    # one recovered from the ADMM solution, S y = A (x* − x'), agree.
+    scale = np.abs(np.asarray(box.impulse)).max()
+    np.testing.assert_allclose(np.asarray(admm.impulse), np.asarray(box.impulse), atol=1e-5 * max(scale, 1.0))
 
 
 def test_project_float32_close_to_float64(states):
