@@ -86,6 +86,9 @@ class ModelConfig:
         net = NetConfig(**net)
         ro = dict(d["rollout"])
         ro["qp_cfg"] = contact.ContactQPConfig(**ro["qp_cfg"])
+        # Checkpoints written before RolloutConfig.pd existed were trained with Eq. 8 at the
+        # current state: keep them on the rule they were trained with.
+        ro.setdefault("pd", "explicit")
         return cls(net=net, rollout=rollout.RolloutConfig(**ro), window=int(d["window"]),
                    train_contact_mode=d["train_contact_mode"])
 

@@ -65,3 +65,15 @@ def test_rollout_follows_the_pd_closed_loop(pd):
         assert ratio == pytest.approx(np.abs(poles).max() ** 4, rel=0.1)  # it is the −1.23 pole
     else:
         assert growth < 0.5
+
+
+def test_old_checkpoints_keep_the_rule_they_were_trained_with():
+    """A config written before ``RolloutConfig.pd`` existed (the 6-epoch checkpoint's) loads
+    with the explicit rule; a new config round-trips its own."""
+    from dnd_jax import model as M
+
+    d = M.ModelConfig.small().to_dict()
+    assert d["rollout"]["pd"] == "implicit"
+    assert M.ModelConfig.from_dict(d).rollout.pd == "implicit"
+    del d["rollout"]["pd"]
+    assert M.ModelConfig.from_dict(d).rollout.pd == "explicit"
