@@ -57,6 +57,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-attentive-pd", action="store_true", help="ablation w/o attentive PD (meta-PD)")
     p.add_argument("--no-qp", action="store_true", help="no constrained update")
     p.add_argument("--no-nonpen", action="store_true", help="no non-penetration rows")
+    p.add_argument("--pd", choices=("implicit", "explicit"), default=None,
+                   help="the rollout's PD rule (RolloutConfig.pd; default: implicit, or the --init "
+                        "checkpoint's own rule)")
     choices = {"stage": train_lib.STAGES, "noise": train_lib.NOISES}
     for f in dataclasses.fields(train_lib.TrainConfig):
         if f.name in SKIPPED:
@@ -101,6 +104,8 @@ def main(argv=None) -> None:
         print(f"--init {args.init}: model config from the checkpoint (--config and the variant flags are ignored)")
     else:
         cfg = model_config(args)
+    if args.pd is not None:  # e.g. continue a checkpoint trained with the explicit rule under the implicit one
+        cfg = cfg.replace(rollout=cfg.rollout.replace(pd=args.pd))
     if args.backbone != "init":
         if tc.stage != "backbone":
             raise SystemExit("--backbone: only with --stage backbone")

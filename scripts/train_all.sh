@@ -17,7 +17,7 @@ mkdir -p "$OUT/runs"
 cmu=${CMU_DIR:+--cmu "$CMU_DIR"}
 python3 -m experiments.make_data --out "$OUT/data" $cmu --no-render --workers 16 --cameras 8 --overwrite \
   > "$OUT/make_data.log" 2>&1 || { tail "$OUT/make_data.log"; exit 1; }
-common="--data $OUT/data --epochs $E --batch-size 64 --time-limit $TL"
+common="--data $OUT/data --epochs $E --batch-size 64 --time-limit $TL --pd implicit"
 train() {  # name, then flags
   local name=$1; shift
   XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM:-0.08} python3 -m experiments.train "$@" --out "$OUT/runs/$name" \
@@ -35,7 +35,7 @@ MEM=0.15 train dnd_paper $common --config paper
 # The backbone's data (rendered crops) is made while the dynamics runs compile.
 MUJOCO_GL=egl python3 -m experiments.make_data --out "$OUT/data_crops" $cmu --crop 64 --workers 12 --cameras 8 \
   --overwrite > "$OUT/make_data_crops.log" 2>&1 || tail "$OUT/make_data_crops.log"
-train backbone --stage backbone --data "$OUT/data_crops" --epochs 30 --time-limit $((TL - 60)) $(init dnd)
+train backbone --stage backbone --data "$OUT/data_crops" --epochs 30 --time-limit $((TL - 60)) --pd implicit $(init dnd)
 wait
 for n in dnd accnet velnet noifc nopct nopd dnd_mediapipe dnd_paper backbone; do
   echo "== $n"; tail -c 600 "$OUT/train_$n.log"; echo
