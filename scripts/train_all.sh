@@ -35,8 +35,10 @@ train nopd $common --no-attentive-pd $(init nopd)
 train dnd_mediapipe $common --noise mediapipe $(init dnd)
 MEM=0.15 train dnd_paper $common --config paper
 # The backbone's data (rendered crops) is made while the dynamics runs compile.
-want backbone && MUJOCO_GL=egl python3 -m experiments.make_data --out "$OUT/data_crops" $cmu --crop 64 --workers 12 --cameras 8 \
-  --overwrite > "$OUT/make_data_crops.log" 2>&1 || tail "$OUT/make_data_crops.log"
+if want backbone; then
+  MUJOCO_GL=egl python3 -m experiments.make_data --out "$OUT/data_crops" $cmu --crop 64 --workers 12 --cameras 8 \
+    --overwrite > "$OUT/make_data_crops.log" 2>&1 || tail "$OUT/make_data_crops.log"
+fi
 train backbone --stage backbone --data "$OUT/data_crops" --epochs 30 --time-limit $((TL - 60)) --pd implicit $(init dnd)
 wait
 for n in dnd accnet velnet noifc nopct nopd dnd_mediapipe dnd_paper backbone; do
