@@ -3,6 +3,7 @@ rendered test split (07_01, one camera, 64-pixel crops). The reference: the stor
 (MuJoCo C FK of the data builder)."""
 
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -34,8 +35,13 @@ def trained_ckpt(tmp_path_factory):
 def test_backbone_input_needs_crops_of_its_size_and_a_trained_backbone(test_split, trained_ckpt, tmp_path):
     _, ws = test_split
     _, cfg = ckpt_lib.load_bundled()
-    ok, why = ev.backbone_available(ws, cfg, ckpt_lib.BUNDLED)  # its backbone was never trained
+    # A checkpoint without training.json (as written before it existed) counts as dynamics-only.
+    old = tmp_path / "dynamics_only"
+    shutil.copytree(ckpt_lib.BUNDLED, old)
+    (old / "training.json").unlink(missing_ok=True)
+    ok, why = ev.backbone_available(ws, cfg, old)
     assert not ok and "never trained" in why
+    assert ev.backbone_available(ws, cfg, ckpt_lib.BUNDLED) == (True, "")  # the shipped one is trained
     assert ev.backbone_available(ws, cfg, trained_ckpt) == (True, "")
     no_crops = dataset.WindowSet(**{**{k: getattr(ws, k) for k in ws.__dataclass_fields__}, "crops": None})
     ok, why = ev.backbone_available(no_crops, cfg, trained_ckpt)
