@@ -96,7 +96,11 @@ def test_evaluate_cli_with_both_inputs(test_split, trained_ckpt, tmp_path):
     assert "MPJPE-uvd" in res["rows_backbone"]["kinematic backbone"]
     md = (tmp_path / "r" / "results.md").read_text()
     assert "on our backbone's output" in md and "on noise-augmented ground truth" in md
-    # The bundled checkpoint (untrained backbone): auto keeps the old behaviour, noisy ground truth only.
-    cli.main(["--data", str(data), "--checkpoint", str(ckpt_lib.BUNDLED), "--out", str(tmp_path / "s")])
+    # A checkpoint whose backbone was never trained (no training.json, as before it existed):
+    # auto keeps the old behaviour, noisy ground truth only.
+    old = tmp_path / "dynamics_only"
+    shutil.copytree(ckpt_lib.BUNDLED, old)
+    (old / "training.json").unlink(missing_ok=True)
+    cli.main(["--data", str(data), "--checkpoint", str(old), "--out", str(tmp_path / "s")])
     res = json.loads((tmp_path / "s" / "results.json").read_text())
     assert res["inputs"] == ["noisy-gt"] and "rows_backbone" not in res
