@@ -49,12 +49,9 @@ renamed over the target only when complete.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import secrets
 from pathlib import Path
-from typing import Iterator
 
 import mujoco
 import numpy as np
@@ -62,6 +59,7 @@ import numpy as np
 from dnd_jax import body as body_mod
 from dnd_jax import constants as C
 from dnd_jax import rotations
+from dnd_jax.atomic import atomic_path
 from dnd_jax.data import amass
 from dnd_jax.data.motion import MocapMotion, continuous_euler, rotations_f64
 from dnd_jax.motion import Motion
@@ -80,25 +78,6 @@ _MOTION_FIELDS = ("q", "q_kin", "trans_world", "R_cam", "joints_cam", "joints_wo
 
 # ---------------------------------------------------------------------------------------------
 # Files
-
-
-@contextlib.contextmanager
-def atomic_path(path) -> Iterator[Path]:
-    """Yield a hidden temporary path beside ``path`` (same suffix); on success rename it over
-    ``path``, on any error remove it. The folder must exist."""
-    p = Path(path)
-    if not p.parent.is_dir():
-        raise FileNotFoundError(f"path: the folder {str(p.parent)!r} does not exist")
-    tmp = p.parent / f".{p.stem}.{secrets.token_hex(6)}.tmp{p.suffix}"
-    try:
-        yield tmp
-        if not tmp.exists():
-            raise RuntimeError(f"atomic_path: nothing was written for {str(p)!r}")
-        os.replace(tmp, p)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
 
 
 # ---------------------------------------------------------------------------------------------

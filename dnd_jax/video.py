@@ -10,13 +10,13 @@ is the codec this OpenCV build can encode; ``avc1``/H.264 are not available here
 from __future__ import annotations
 
 import math
-import os
-import secrets
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
 import cv2
 import numpy as np
+
+from dnd_jax.atomic import atomic_path
 
 FOURCC = "mp4v"
 
@@ -122,13 +122,11 @@ def write_video(path, frames, fps: float) -> Path:
     p = Path(path)
     if p.suffix.lower() != ".mp4":
         raise ValueError(f"path: expected a .mp4 file name, got {str(p)!r}")
-    if not p.parent.is_dir():
-        raise FileNotFoundError(f"path: the folder {str(p.parent)!r} does not exist")
     T, H, W, _ = frames.shape
-    # A hidden unique name in the same folder (so the rename is atomic) that keeps the suffix:
-    # OpenCV picks the container from it. OpenCV creates the file, so the umask applies.
-    tmp = str(p.parent / f".{p.stem}.{secrets.token_hex(6)}.tmp.mp4")
-    try:
+    # ``atomic_path``: a hidden unique name in the same folder that keeps the suffix (OpenCV picks
+    # the container from it); OpenCV creates the file, so the umask applies.
+    with atomic_path(p) as tmp_path:
+        tmp = str(tmp_path)
         writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*FOURCC), float(fps), (W, H))
         if not writer.isOpened():
             raise RuntimeError(f"write_video: OpenCV cannot open a {FOURCC} writer for {str(p)!r}")
@@ -141,9 +139,4 @@ def write_video(path, frames, fps: float) -> Path:
         if info.n_frames != T or (info.width, info.height) != (W, H):
             raise RuntimeError(f"write_video: {str(p)!r} read back as {info.n_frames} frames of "
                                f"{info.width}×{info.height}, expected {T} of {W}×{H}")
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     return p

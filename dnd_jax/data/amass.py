@@ -37,7 +37,6 @@ Malformed files raise ``ValueError`` naming the file and the key.
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -46,6 +45,7 @@ import numpy as np
 from dnd_jax import body as body_mod
 from dnd_jax import constants as C
 from dnd_jax import rotations
+from dnd_jax.atomic import atomic_path
 from dnd_jax.data.motion import MocapMotion, continuous_euler, forward_kinematics, rotations_f64
 
 __all__ = ["load", "load_folder", "save_npz", "to_motion", "LAYOUTS"]
@@ -182,15 +182,8 @@ def save_npz(motion: MocapMotion, path, *, pelvis_offset=None) -> Path:
         "source": np.asarray(motion.source),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
     return path

@@ -109,6 +109,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dnd_jax import constants as C
+from dnd_jax.atomic import atomic_path
 from dnd_jax.data import amass, bvh, camera, contacts as contacts_mod, render
 from dnd_jax.data.motion import MocapMotion
 
@@ -849,17 +850,9 @@ def iterate(windowset: WindowSet, batch_size: int, rng=None, shuffle: bool = Tru
 
 
 def _save_npz_atomic(path: Path, arrays: dict) -> Path:
-    """``np.savez_compressed`` to a temporary file beside ``path``, then rename."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """``np.savez_compressed`` to a temporary file beside ``path``, then rename (``atomic_path``)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
     return path
 
 
