@@ -445,12 +445,16 @@ def mujoco_c_rollout(mj_model, inputs: RolloutInputs, init: RolloutState,
             q = q + qd_new * dt                                   # Eq. 13
             q_trans = q_trans + qd_trans_new * dt                 # Eq. 14
             qd, qd_trans, R_cam = qd_new, qd_trans_new, R_next
+    return pack(rec, PeerState(q=q, qd=qd, q_trans=q_trans, qd_trans=qd_trans, R_cam=R_cam))
+
+
+def pack(rec: dict, final: PeerState) -> tuple[PeerState, PeerOutputs]:
+    """A peer loop's per-frame records (lists, q and q̇ in qpos order) and final state (numpy, qpos
+    order) → (final state, outputs), both in the paper's q order as ours."""
     out = {k: np.stack(v) for k, v in rec.items()}
     for k in ("q", "qd"):
         out[k] = qpos_to_paper(out[k])
-    final = PeerState(q=qpos_to_paper(q), qd=qpos_to_paper(qd), q_trans=q_trans, qd_trans=qd_trans,
-                      R_cam=R_cam)
-    return final, PeerOutputs(**out)
+    return final._replace(q=qpos_to_paper(final.q), qd=qpos_to_paper(final.qd)), PeerOutputs(**out)
 
 
 __all__ = ["CDynamics", "PaperSOCP", "PeerOutputs", "PeerState", "QPProjection", "WindowArrays",

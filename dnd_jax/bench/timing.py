@@ -519,18 +519,27 @@ def bench_peers(bcfg: BenchConfig, mj_model, window, ours: dict, executables: di
              **extra}
         return e
 
+    def same_entry(run, ours_key, **extra):  # a peer solving our problem: checked against ours
+        out = run()[1]
+        against = {"no_qp": "ours, qp off", "qp": "ours, qp on"}[ours_key]
+        return entry(_check(_diff(out.q, out.q_trans, *ref[ours_key]), TOL_SAME_PROBLEM, against),
+                     timed(run), ours_key, **extra)
+
     if "mujoco_c" in wanted:
         run = lambda: peers.mujoco_c_rollout(mj_model, inputs_np, init_np, cfg_free, dynamics=dyn)
-        out = run()[1]
-        res["mujoco_c"] = entry(_check(_diff(out.q, out.q_trans, *ref["no_qp"]), TOL_SAME_PROBLEM,
-                                       "ours, qp off"), timed(run), "no_qp")
+        res["mujoco_c"] = same_entry(run, "no_qp")
     if "mujoco_c_daqp" in wanted:
         proj = peers.QPProjection("daqp")
         run = lambda: peers.mujoco_c_rollout(mj_model, inputs_np, init_np, cfg_qp, proj, dynamics=dyn)
-        out = run()[1]
-        res["mujoco_c_daqp"] = entry(_check(_diff(out.q, out.q_trans, *ref["qp"]), TOL_SAME_PROBLEM,
-                                            "ours, qp on"), timed(run), "qp")
+        res["mujoco_c_daqp"] = same_entry(run, "qp")
     socp_ref = None
+
+    def socp_entry(run, **extra):  # a peer solving the paper's SOCP: checked against cvxpy + Clarabel
+        out = run()[1]
+        return entry(_check(_diff(out.q, out.q_trans, socp_ref.q, socp_ref.q_trans), TOL_SOCP,
+                            "the same SOCP (main Eq. 15) solved by cvxpy + Clarabel"), timed(run), "qp",
+                     difference_to_ours=_diff(out.q, out.q_trans, *ref["qp"]), **extra)
+
     if {"mujoco_c_cvxpylayers", "torch_cvxpylayers"} & wanted:
         reason = _missing("cvxpylayers", "cvxpy", "torch")
         if reason:
@@ -542,11 +551,7 @@ def bench_peers(bcfg: BenchConfig, mj_model, window, ours: dict, executables: di
     if "mujoco_c_cvxpylayers" in wanted and socp_ref is not None:
         layer = peers.PaperSOCP("cvxpylayers")
         run = lambda: peers.mujoco_c_rollout(mj_model, inputs_np, init_np, cfg_qp, layer, dynamics=dyn)
-        out = run()[1]
-        res["mujoco_c_cvxpylayers"] = entry(
-            _check(_diff(out.q, out.q_trans, socp_ref.q, socp_ref.q_trans), TOL_SOCP,
-                   "the same SOCP (main Eq. 15) solved by cvxpy + Clarabel"), timed(run), "qp",
-            difference_to_ours=_diff(out.q, out.q_trans, *ref["qp"]))
+        res["mujoco_c_cvxpylayers"] = socp_entry(run)
     if {"torch", "torch_cvxpylayers"} & wanted:
         reason = _missing("torch")
         if reason:
@@ -559,19 +564,13 @@ def bench_peers(bcfg: BenchConfig, mj_model, window, ours: dict, executables: di
             tdyn = torch_peer.TorchDynamics(mj_model)
             if "torch" in wanted:
                 run = lambda: torch_peer.torch_rollout(mj_model, inputs_np, init_np, cfg_free, dynamics=tdyn)
-                out = run()[1]
-                res["torch"] = entry(_check(_diff(out.q, out.q_trans, *ref["no_qp"]), TOL_SAME_PROBLEM,
-                                            "ours, qp off"), timed(run), "no_qp",
-                                     torch=torch.__version__, threads=torch.get_num_threads())
+                res["torch"] = same_entry(run, "no_qp", torch=torch.__version__,
+                                          threads=torch.get_num_threads())
             if "torch_cvxpylayers" in wanted and socp_ref is not None:
                 layer = peers.PaperSOCP("cvxpylayers")
                 run = lambda: torch_peer.torch_rollout(mj_model, inputs_np, init_np, cfg_qp, layer, dynamics=tdyn)
-                out = run()[1]
-                res["torch_cvxpylayers"] = entry(
-                    _check(_diff(out.q, out.q_trans, socp_ref.q, socp_ref.q_trans), TOL_SOCP,
-                           "the same SOCP (main Eq. 15) solved by cvxpy + Clarabel"), timed(run), "qp",
-                    difference_to_ours=_diff(out.q, out.q_trans, *ref["qp"]),
-                    torch=torch.__version__, threads=torch.get_num_threads())
+                res["torch_cvxpylayers"] = socp_entry(run, torch=torch.__version__,
+                                                      threads=torch.get_num_threads())
     return res
 
 

@@ -19,7 +19,7 @@ import torch
 
 from dnd_jax import constants as C
 from dnd_jax.bench import peers
-from dnd_jax.body import paper_to_qpos, qpos_to_paper
+from dnd_jax.body import paper_to_qpos
 from dnd_jax.rollout import RolloutConfig, RolloutInputs, RolloutState
 
 TorchDynamics = peers.CDynamics  # the quantities come from MuJoCo C, as in the authors' code
@@ -138,12 +138,8 @@ def torch_rollout(mj_model, inputs: RolloutInputs, init: RolloutState,
             q = q + qd_new * dt                                                        # Eq. 13
             q_trans = q_trans + qd_trans_new * dt                                      # Eq. 14
             qd, qd_trans, R_cam = qd_new, qd_trans_new, R_next
-    out = {k: np.stack(v) for k, v in rec.items()}
-    for k in ("q", "qd"):
-        out[k] = qpos_to_paper(out[k])
-    final = peers.PeerState(q=qpos_to_paper(q.numpy()), qd=qpos_to_paper(qd.numpy()),
-                            q_trans=q_trans.numpy(), qd_trans=qd_trans.numpy(), R_cam=R_cam.numpy())
-    return final, peers.PeerOutputs(**out)
+    return peers.pack(rec, peers.PeerState(q=q.numpy(), qd=qd.numpy(), q_trans=q_trans.numpy(),
+                                           qd_trans=qd_trans.numpy(), R_cam=R_cam.numpy()))
 
 
 __all__ = ["TorchDynamics", "inertial_force_torch", "so3_exp_torch", "torch_rollout"]
