@@ -64,3 +64,12 @@ def capsule_z_extent(m: mujoco.MjModel, d: mujoco.MjData) -> tuple[np.ndarray, n
     axis_z = d.geom_xmat[ids].reshape(-1, 3, 3)[:, 2, 2]
     reach = np.abs(axis_z) * m.geom_size[ids, 1] + m.geom_size[ids, 0]
     return ids, d.geom_xpos[ids, 2] + reach, d.geom_xpos[ids, 2] - reach
+
+
+def joint_fk(m: mujoco.MjModel, q) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo C kinematics of paper-layout q: joint positions (24, 3), global frames (24, 3, 3)."""
+    data = mujoco.MjData(m)
+    data.qpos[:] = np.asarray(q)[C.QPOS_FROM_PAPER]
+    mujoco.mj_kinematics(m, data)
+    bid = body_ids(m)
+    return data.xpos[bid].copy(), data.xmat[bid].reshape(-1, 3, 3).copy()

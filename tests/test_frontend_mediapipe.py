@@ -11,7 +11,6 @@ from pathlib import Path
 
 import cv2
 import jax
-import mujoco
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -19,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from dnd_jax import body, ik
 from dnd_jax import constants as C
 from dnd_jax.frontends import mediapipe as fm
+from mujoco_reference import joint_fk
 
 DEG = np.pi / 180.0
 ROT_TOL_DEG = 2.0   # the issue's bound per joint
@@ -27,15 +27,6 @@ HAVE_MEDIAPIPE = importlib.util.find_spec("mediapipe") is not None
 # The real clip, bundled with the package (a copy of shared/data/video's), so CI needs no shared/.
 VIDEO = (Path(__file__).resolve().parent.parent / "dnd_jax" / "assets" / "real_video"
          / "pose2sim_demo_singleperson_cam01.mp4")
-
-
-def _fk(mj_model, q):
-    """MuJoCo C kinematics of paper-layout q: joints (24, 3), global frames (24, 3, 3)."""
-    data = mujoco.MjData(mj_model)
-    data.qpos[:] = np.asarray(q)[C.QPOS_FROM_PAPER]
-    mujoco.mj_kinematics(mj_model, data)
-    bid = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in C.JOINT_NAMES]
-    return data.xpos[bid].copy(), data.xmat[bid].reshape(-1, 3, 3).copy()
 
 
 def _euler(R):
@@ -85,7 +76,7 @@ def _prior_pose(rng, straight=False):
 def _observe(mj_model, q, betas):
     """BlazePose-like observations of our body at q (camera frame): hip-centred world
     landmarks (33, 3), normalised image landmarks (33, 2), FK joints and frames."""
-    J, G = _fk(mj_model, q)
+    J, G = joint_fk(mj_model, q)
     Xc = fm.world_landmarks_from_frames(J, G, betas)
     hips = 0.5 * (Xc[fm.LM["left_hip"]] + Xc[fm.LM["right_hip"]])
     return Xc - hips, Xc[:, :2] / Xc[:, 2:], J, G
@@ -182,7 +173,7 @@ def test_general_poses_recover_what_landmarks_observe(shapes):
         G_est = _globals(_local_rotations(q_est[k]))
         ang = _angle_deg(G_est[frames], G_fk[frames])
         assert ang.max() < ROT_TOL_DEG, f"pose {k}: frames {ang.round(2)}"
-        J_est, _ = _fk(mj_model, q_est[k])
+        J_est, _ = joint_fk(mj_model, q_est[k])
         for a, b in bones:
             u, v = J_est[b] - J_est[a], J_fk[b] - J_fk[a]
             cos = u @ v / np.linalg.norm(u) / np.linalg.norm(v)
@@ -213,7 +204,7 @@ def test_pnp_against_cv2_and_a_synthetic_camera(shapes):
     for trial in range(4):
         q = _prior_pose(rng)
         q[C.ROOT_TRANS] = [0.0, 0.0, 0.0]
-        J, G = _fk(mj_model, q)
+        J, G = joint_fk(mj_model, q)
         X = fm.world_landmarks_from_frames(J, G, betas)
         X = X - 0.5 * (X[fm.LM["left_hip"]] + X[fm.LM["right_hip"]])
         R_true = _rv(rng.uniform(-0.4, 0.4, 3)).as_matrix()
@@ -254,7 +245,7 @@ def test_pnp_translation_modes(shapes, mode):
     the ray through their midpoint (where the camera truly looks here)."""
     betas, mj_model = shapes[0]
     K = fm.intrinsics(640, 480, 55.0)
-    J, G = _fk(mj_model, _prior_pose(np.random.default_rng(4)))
+    J, G = joint_fk(mj_model, _prior_pose(np.random.default_rng(4)))
     X = fm.world_landmarks_from_frames(J, G, betas)
     X = X - 0.5 * (X[fm.LM["left_hip"]] + X[fm.LM["right_hip"]])
     t_true = np.array([0.7, -0.3, 4.0])
@@ -287,7 +278,7 @@ def test_clip_betas_recover_the_long_bones(shapes):
 
 def _person(mj_model, betas, q, K):
     """Landmarks (world, pixel image) of our body at camera-frame pose q."""
-    J, G = _fk(mj_model, q)
+    J, G = joint_fk(mj_model, q)
     Xc = fm.world_landmarks_from_frames(J, G, betas)
     uv = Xc @ K.T
     hips = 0.5 * (Xc[fm.LM["left_hip"]] + Xc[fm.LM["right_hip"]])

@@ -9,18 +9,10 @@ from scipy.spatial.transform import Rotation
 
 from dnd_jax import body, ik
 from dnd_jax import constants as C
+from mujoco_reference import joint_fk
 
 N_POSES = 6  # per body shape
 ROT_TOL = 1e-4  # rad, the issue's bound; float64 gets ~1e-12
-
-
-def _mj_fk(mj_model, q):
-    """MuJoCo C kinematics of paper-layout q: joint positions (24, 3), global frames (24, 3, 3)."""
-    data = mujoco.MjData(mj_model)
-    data.qpos[:] = np.asarray(q)[C.QPOS_FROM_PAPER]
-    mujoco.mj_kinematics(mj_model, data)
-    bid = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in C.JOINT_NAMES]
-    return data.xpos[bid].copy(), data.xmat[bid].reshape(-1, 3, 3).copy()
 
 
 def _random_q(rng, pure_twist_leaves, betas):
@@ -71,7 +63,7 @@ def cases():
         mj_model = mujoco.MjModel.from_xml_string(body.write_mjcf(betas))
         for pure in (True, False):
             qs = np.stack([_random_q(rng, pure, betas) for _ in range(N_POSES)])
-            fk = [_mj_fk(mj_model, q) for q in qs]
+            fk = [joint_fk(mj_model, q) for q in qs]
             out.append(dict(betas=betas, pure=pure, q=qs, joints=np.stack([f[0] for f in fk]),
                             frames=np.stack([f[1] for f in fk]), mj_model=mj_model))
     return out
@@ -132,7 +124,7 @@ def test_ik_general_pose(cases, solve, fns):
             np.testing.assert_allclose(R[:, leaf], ref.as_matrix(), atol=1e-10)
         for n in range(N_POSES):
             q = np.asarray(ik.rotations_to_q(R[n], c["joints"][n, 0]))
-            joints, _ = _mj_fk(c["mj_model"], q)
+            joints, _ = joint_fk(c["mj_model"], q)
             np.testing.assert_allclose(joints, c["joints"][n], atol=1e-9)
 
 
@@ -191,7 +183,7 @@ def test_ik_gradient_matches_finite_differences(cases):
     gj, gt = grad(joints, twist)
     assert np.all(np.isfinite(gj)) and np.all(np.isfinite(gt))
     # At the rest pose every swing is exactly zero (the closed form has no axis to normalise).
-    rest, _ = _mj_fk(c["mj_model"], np.zeros(C.NQ))
+    rest, _ = joint_fk(c["mj_model"], np.zeros(C.NQ))
     assert all(np.all(np.isfinite(g)) for g in grad(jnp.asarray(rest), jnp.zeros(ik.N_TWIST)))
     h = 1e-6
     for _ in range(3):
