@@ -144,21 +144,12 @@ def test_bad_arguments(clip):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("changes", [
-    dict(variant="accnet"), dict(variant="velnet"), dict(ifc=False), dict(attentive_pd=False),
+@pytest.mark.parametrize("part, changes", [
+    ("net", dict(variant="accnet")), ("net", dict(variant="velnet")), ("net", dict(ifc=False)),
+    ("net", dict(attentive_pd=False)), ("rollout", dict(qp=False)), ("rollout", dict(contact_mode="hard")),
 ])
-def test_every_ablation_config_runs_one_window(changes):
-    cfg = CFG.replace(net=CFG.net.replace(**changes))
-    gt = np.load(SAMPLE / "walk_sample_gt.npz")
-    with jax.enable_x64(False):
-        m = dnd_jax.infer_motion(gt["q_cam"][:16], gt["betas"], _params(cfg), fps=30.0, config=cfg)
-    assert np.all(np.isfinite(m.q))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("rollout_changes", [dict(qp=False), dict(contact_mode="hard")])
-def test_qp_off_and_hard_contact_configs_run(rollout_changes):
-    cfg = CFG.replace(rollout=CFG.rollout.replace(**rollout_changes))
+def test_every_ablation_and_rollout_config_runs_one_window(part, changes):
+    cfg = CFG.replace(**{part: getattr(CFG, part).replace(**changes)})
     gt = np.load(SAMPLE / "walk_sample_gt.npz")
     with jax.enable_x64(False):
         m = dnd_jax.infer_motion(gt["q_cam"][:16], gt["betas"], _params(cfg), fps=30.0, config=cfg)
