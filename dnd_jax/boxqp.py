@@ -25,7 +25,9 @@ Algorithm (primal active set, Nocedal & Wright 2006 Alg. 16.3, on the box; stati
 -----------------------------------------------------------------------------------------------
 A feasible iterate z (with its y = S⁻¹ (z − c)) and a working set 𝓦 = 𝓛 ∪ 𝓤 of rows held at
 l (𝓛) or u (𝓤). Start: z = Π(c) (Π clips to [l, u]), 𝓛 = {c_i < l_i}, 𝓤 = {c_i > u_i}, and
-y = S⁻¹ (z − c) by one Cholesky of S. Each of ``iters`` steps (a ``lax.fori_loop``):
+y = S⁻¹ (z − c) by one Cholesky of S. Then at most ``iters`` steps (a ``lax.while_loop`` that
+stops at the first step that proves (K), below; under ``vmap`` it runs until every problem of
+the batch has, the finished ones' steps being the identity):
 
 1. the minimiser of (B) on the face of 𝓦 (d = mask of 𝓦, b = l on 𝓛, u on 𝓤):
 
@@ -39,8 +41,8 @@ y = S⁻¹ (z − c) by one Cholesky of S. Each of ``iters`` steps (a ``lax.fori
    ``z ← z + α (z* − z)``, ``y ← y + α (y* − y)`` (z = c + S y is linear in y);
 3. α < 1: add the blocking row(s) to 𝓦 at the bound they hit. α = 1 (z = z* is the face's
    minimiser): drop from 𝓦 every row whose multiplier has the wrong sign (y*_i < 0 on 𝓛,
-   y*_i > 0 on 𝓤; never a row with l_i = u_i). No wrong sign: (K) holds, and every further
-   step is the identity.
+   y*_i > 0 on 𝓤; never a row with l_i = u_i). No wrong sign: (K) holds, every further
+   step is the identity, and the loop stops.
 
 Every iterate is feasible and the cost never increases, so a step budget that runs out leaves
 a feasible, suboptimal point, never an infeasible one. At the solution y is that of (A1) for
@@ -92,6 +94,7 @@ class BoxQPInfo(NamedTuple):
     lower: jax.Array     # (m,) bool  rows active at l
     upper: jax.Array     # (m,) bool  rows active at u
     residual: jax.Array  # ()  ‖z − Π(z − κ ∘ y)‖∞, κ = diag(S): 0 iff (K) holds (no gradient)
+    steps: jax.Array     # ()  int32, active-set steps taken (≤ iters; the last one proved (K))
 
 
 def _face_matrix(S, d):
@@ -128,7 +131,7 @@ def _regulariser(S):
 
 
 def _solve(iters, S, c, l, u):
-    """Steps 1–3, ``iters`` times from z = Π(c).  → (y, z, lower, upper)"""
+    """Steps 1–3 from z = Π(c), until (K) or ``iters`` steps.  → (y, z, lower, upper, steps)"""
     reg = _regulariser(S)
     fixed = l == u  # never dropped: any multiplier sign is right
     lower, upper = c < l, c > u
@@ -136,8 +139,8 @@ def _solve(iters, S, c, l, u):
     every = jnp.ones_like(fixed)
     y = _refined_solve(S, every, reg, z - c)  # S⁻¹ (z − c)
 
-    def step(_, carry):
-        z, y, lower, upper = carry
+    def step(carry):
+        z, y, lower, upper, k, _ = carry
         d = lower | upper
         y_f = _face_solve(S, c, l, u, lower, upper, reg)  # (A1)
         z_f = c + S @ y_f
@@ -152,12 +155,18 @@ def _solve(iters, S, c, l, u):
         block = ~full & (ratio <= alpha)
         z = jnp.where(block & under_l, l, jnp.where(block & over_u, u, z + alpha * dz))
         y = y + alpha * (y_f - y)
-        lower = (lower & ~(full & (y_f < 0) & ~fixed)) | (block & under_l)
-        upper = (upper & ~(full & (y_f > 0) & ~fixed)) | (block & over_u)
-        return z, y, lower, upper
+        drop_l, drop_u = full & lower & (y_f < 0) & ~fixed, full & upper & (y_f > 0) & ~fixed
+        lower = (lower & ~drop_l) | (block & under_l)
+        upper = (upper & ~drop_u) | (block & over_u)
+        done = full & ~jnp.any(drop_l | drop_u)  # the face's minimiser with right signs: (K)
+        return z, y, lower, upper, k + 1, done
 
-    z, y, lower, upper = jax.lax.fori_loop(0, iters, step, (z, y, lower, upper))
-    return y, z, lower, upper
+    def more(carry):
+        return (carry[4] < iters) & ~carry[5]
+
+    start = (z, y, lower, upper, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    z, y, lower, upper, steps, _ = jax.lax.while_loop(more, step, start)
+    return y, z, lower, upper, steps
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -167,7 +176,7 @@ def _box_qp(iters, S, c, l, u):
 
 def _box_qp_fwd(iters, S, c, l, u):
     out = _solve(iters, S, c, l, u)
-    y, _, lower, upper = out
+    y, _, lower, upper, _ = out
     return out, (S, y, lower, upper)
 
 
@@ -222,9 +231,9 @@ def solve_box_qp(S, c, l, u, *, iters: int = DEFAULT_ITERS):
 def solve_box_qp_with_info(S, c, l, u, *, iters: int = DEFAULT_ITERS) -> BoxQPInfo:
     """``solve_box_qp`` with z, the active set and the KKT residual (a ``BoxQPInfo``)."""
     S, c, l, u, iters = _prepare(S, c, l, u, iters)
-    y, z, lower, upper = _box_qp(iters, S, c, l, u)
+    y, z, lower, upper, steps = _box_qp(iters, S, c, l, u)
     res = _residual(*(jax.lax.stop_gradient(v) for v in (S, l, u, y, z)))
-    return BoxQPInfo(y=y, z=z, lower=lower, upper=upper, residual=res)
+    return BoxQPInfo(y=y, z=z, lower=lower, upper=upper, residual=res, steps=steps)
 
 
 __all__ = ["BoxQPInfo", "DEFAULT_ITERS", "solve_box_qp", "solve_box_qp_with_info"]

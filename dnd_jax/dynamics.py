@@ -21,13 +21,24 @@ name             shape              meaning
                                     (``R I_i Rᵀ``, supplement Eq. 15)
 ===============  =================  ==========================================================
 
-**Sources.** MJX's passes: ``kinematics``, ``com_pos``, ``crb`` + ``full_m`` (the MJCF says
-``jacobian="dense"``, so ``full_m`` returns the dense M that ``crb`` built, no extra work),
-``com_vel`` + ``rne`` (one RNE call gives the bias, with or without gravity). The 28 Jacobians
-come at once from MJX's ``cdof`` and a static ancestor mask (``point_jacobians``: one product
-instead of 28 ``mjx.jac`` tree walks), and every permutation to paper order is one gather with a
-static index. Measured on the 2-core CPU (benchmarks/NOTES.md, Changes): ``quantities`` lowers to
-≈ 13 300 StableHLO ops (was ≈ 13 900), ≈ 9 900 of them ``mjx.kinematics``.
+**Sources.** ``quantities`` and the functions below it: the fixed-tree kinematics and
+Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body's
+``mjx.Model``), and from them
+
+* the mass matrix (supplement Eq. 1) ``M = Σ_b m_b J_bᵀ J_b + J_{r,b}ᵀ I_b J_{r,b} + diag(armature)``
+  — the sum MuJoCo's composite-rigid-body pass (``mj_crb``) evaluates recursively, plus the
+  armature it adds to the diagonal;
+* the bias by Newton–Euler at each COM with q̈ = 0 (what ``mj_rne`` computes): with
+  ``v = J q̇``, ``ω = J_r q̇`` and the velocity-product accelerations ``J̇ q̇``, ``J̇_r q̇`` (the
+  forward-mode derivative of ``q ↦ J(q) q̇`` along q̇),
+  ``C = Σ_b J_bᵀ m_b (J̇_b q̇ − g) + J_{r,b}ᵀ (I_b J̇_{r,b} q̇ + ω_b × I_b ω_b)``.
+
+``quantities_mjx`` computes the same through MJX's own passes (``kinematics``, ``com_pos``,
+``crb`` + ``full_m`` — dense, the MJCF says ``jacobian="dense"`` — ``com_vel`` + ``rne``, the 28
+Jacobians from MJX's ``cdof`` and a static ancestor mask in ``point_jacobians``). It is the
+reference the fast path is tested against (with MuJoCo C), and the path this module took until
+MJX's generic passes (≈ 13 300 StableHLO ops per state, ≈ 9 900 of them ``mjx.kinematics``)
+were measured to be most of a step's time at batch 1 (benchmarks/NOTES.md, Changes).
 """
 
 from __future__ import annotations
@@ -38,6 +49,7 @@ import numpy as np
 from flax import struct
 
 from dnd_jax import constants as C
+from dnd_jax import kinematic_tree as kt
 from dnd_jax.body import Body, paper_to_qpos
 from dnd_jax.mjx_backend import mjx
 
@@ -144,8 +156,9 @@ def point_jacobians(m, d, points, body_ids):
     return jacp, jacr
 
 
-def quantities(body: Body, q, qd, gravity=None) -> Quantities:
-    """Every dynamics quantity at (q, q̇) in one MJX pass.  q, qd: (75,); gravity: (3,) or None.
+def quantities_mjx(body: Body, q, qd, gravity=None) -> Quantities:
+    """``quantities`` through MJX's passes (module docstring: the reference).  q, qd: (75,);
+    gravity: (3,) or None.
 
     ``bias`` is C(q, q̇) with ``gravity`` (default: none) — MuJoCo's ``qfrc_bias`` convention:
     with gravity g it equals ``h_c − Σ_i J_{v,i}ᵀ m_i g`` = h_c + h_g (Eq. 4)."""
@@ -191,69 +204,81 @@ def _world_inertia(m, d, bid):
     return jnp.einsum("bij,bj,bkj->bik", R, m.body_inertia[bid], R)
 
 
+def quantities(body: Body, q, qd, gravity=None) -> Quantities:
+    """Every dynamics quantity at (q, q̇): the tree's kinematics, then M (Eq. 1) and the bias by
+    Newton–Euler (module docstring).  q, qd: (75,); gravity: (3,) or None.
+
+    ``bias`` is C(q, q̇) with ``gravity`` (default: none) — MuJoCo's ``qfrc_bias`` convention:
+    with gravity g it equals ``h_c − Σ_i J_{v,i}ᵀ m_i g`` = h_c + h_g (Eq. 4)."""
+    check_state("q", q)
+    check_state("qd", qd)
+    m = body.model
+    dt = m.body_mass.dtype
+    q, qd = jnp.asarray(q, dt), jnp.asarray(qd, dt)
+    g = jnp.zeros(3, dt) if gravity is None else jnp.asarray(gravity, dt)
+
+    def velocities(qq):  # (v, ω) of every COM at (qq, q̇), and the positions as aux
+        pos = kt.positions(body, qq)
+        return (pos.jac_com @ qd, pos.jacr_com @ qd), pos
+
+    (v, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
+    del v
+    mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
+    jac, jacr, inertia = pos.jac_com, pos.jacr_com, pos.inertia
+    M = (jnp.einsum("b,bik,bil->kl", mass, jac, jac) + jnp.einsum("bik,bij,bjl->kl", jacr, inertia, jacr)
+         + jnp.diag(m.dof_armature.astype(dt)[C.PAPER_FROM_QPOS]))  # Eq. 1 + MuJoCo's armature
+    force = mass[:, None] * (dv - g)  # Newton at each COM
+    torque = jnp.einsum("bij,bj->bi", inertia, dw) + jnp.cross(w, jnp.einsum("bij,bj->bi", inertia, w))  # Euler
+    bias = jnp.einsum("bik,bi->k", jac, force) + jnp.einsum("bik,bi->k", jacr, torque)
+    return Quantities(M=M, bias=bias, com=pos.com, mass=mass, jac_com=jac, jacr_com=jacr,
+                      jac_site=pos.jac_site, site_pos=pos.site_pos, joints=pos.frames.pos,
+                      xmat=pos.frames.rot, inertia=inertia)
+
+
 def mass_matrix(body: Body, q):
     """Mass matrix M(q), paper layout (supplement Eq. 1).  (75,) → (75, 75)."""
     check_state("q", q)
-    m, d = _data(body, q)
-    d = mjx.crb(m, d)
-    return _to_paper_matrix(mjx.full_m(m, d))
+    return quantities(body, q, jnp.zeros_like(jnp.asarray(q))).M
 
 
 def bias_force(body: Body, q, qd, gravity=None):
-    """C(q, q̇) by RNE (gravity off by default; ``gravity`` (3,) adds −Σ Jᵀ m g).  → (75,)."""
-    check_state("q", q)
-    check_state("qd", qd)
-    m, d = _data(body, q, qd)
-    dt = m.body_mass.dtype
-    g = jnp.zeros(3, dt) if gravity is None else jnp.asarray(gravity, dt)
-    mg = m.replace(opt=m.opt.replace(gravity=g))
-    d = mjx.com_vel(mg, d)
-    d = mjx.rne(mg, d)
-    return d.qfrc_bias[C.PAPER_FROM_QPOS]
+    """C(q, q̇) by Newton–Euler (gravity off by default; ``gravity`` (3,) adds −Σ Jᵀ m g).  → (75,)."""
+    return quantities(body, q, qd, gravity=gravity).bias
 
 
 def site_jacobians(body: Body, q):
     """Linear Jacobians of L_toe, R_toe, L_heel, R_heel.  (75,) → (4, 3, 75)."""
     check_state("q", q)
-    m, d = _data(body, q)
-    sid = np.asarray(body.site_id)
-    jac, _ = point_jacobians(m, d, d.site_xpos[sid], np.asarray(m.site_bodyid)[sid])
-    return jac
+    return kt.positions(body, q).jac_site
 
 
 def site_positions(body: Body, q):
     """Contact site positions.  (75,) → (4, 3)."""
     check_state("q", q)
-    _, d = _data(body, q)
-    return d.site_xpos[np.asarray(body.site_id)]
+    return kt.positions(body, q).site_pos
 
 
 def com_jacobians(body: Body, q):
     """Linear and angular Jacobians of every SMPL body's COM.  (75,) → 2 × (24, 3, 75)."""
     check_state("q", q)
-    m, d = _data(body, q)
-    bid = np.asarray(body.body_id)
-    return point_jacobians(m, d, d.xipos[bid], bid)
+    pos = kt.positions(body, q)
+    return pos.jac_com, pos.jacr_com
 
 
 def body_coms(body: Body, q):
     """COM position and mass of each SMPL body.  (75,) → (24, 3), (24,)."""
     check_state("q", q)
-    m, d = _data(body, q)
-    bid = np.asarray(body.body_id)
-    return d.xipos[bid], m.body_mass[bid]
+    return kt.positions(body, q).com, body.model.body_mass[np.asarray(body.body_id, np.int32)]
 
 
 def joint_positions(body: Body, q):
     """3D joint positions (body origins), SMPL order.  (75,) → (24, 3)."""
     check_state("q", q)
-    _, d = _data(body, q)
-    return d.xpos[np.asarray(body.body_id)]
+    return kt.frames(body, q).pos
 
 
 def joint_frames(body: Body, q):
     """Joint positions (24, 3) and orientations (24, 3, 3) in q's frame."""
     check_state("q", q)
-    _, d = _data(body, q)
-    bid = np.asarray(body.body_id)
-    return d.xpos[bid], d.xmat[bid]
+    fr = kt.frames(body, q)
+    return fr.pos, fr.rot

@@ -131,7 +131,8 @@ def test_project_float32_close_to_float64(states):
 
 def test_converges_within_default_steps(states):
     """The active-set iteration reaches (K) well inside DEFAULT_ITERS on these problems, and
-    a too-small budget is seen (the residual is a real check)."""
+    a too-small budget is seen (the residual is a real check). The loop stops at the step that
+    proves (K): every converged problem reports fewer steps than the budget allowed."""
     cfg = contact.ContactQPConfig()
 
     def reduced(j, h, R, v, vt, b, M, iters):
@@ -146,6 +147,10 @@ def test_converges_within_default_steps(states):
         scale = np.abs(np.asarray(info.z)).max(axis=1)
         converged = np.asarray(info.residual) <= 1e-10 * scale
         assert converged.all() == ok, (iters, int(converged.sum()))
+        steps = np.asarray(info.steps)
+        assert np.all(steps <= iters) and np.all(steps >= 1), steps
+        if ok:
+            assert np.all(steps < iters), steps
 
 
 # --- derivatives ------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""MJX dynamics quantities (``dnd_jax.dynamics``) against MuJoCo C and the supplement's §A.
+"""Dynamics quantities (``dnd_jax.dynamics``: the fixed-tree path and MJX's passes) against
+MuJoCo C and the supplement's §A.
 
 References nobody here wrote: MuJoCo C (``mj_fullM``, ``qfrc_bias`` by ``mj_rne``, ``mj_jacSite``,
 ``mj_jacBodyCom``, ``mj_jac``, ``xpos``, ``xipos``, ``ximat``, ``body_inertia``) on the model it
@@ -128,6 +129,10 @@ def _quantities(b, q, qd, gravity):
     return dynamics.quantities(b, q, qd, gravity=gravity)
 
 
+def _quantities_mjx(b, q, qd, gravity):
+    return dynamics.quantities_mjx(b, q, qd, gravity=gravity)
+
+
 def _public(b, q, qd, gravity):
     """The entry points other code calls by name (issue 2), one state."""
     return {"M": dynamics.mass_matrix(b, q), "bias": dynamics.bias_force(b, q, qd, gravity=gravity),
@@ -162,9 +167,15 @@ def _run_batch(fn, samples, reference, dtype) -> dict:
 
 
 @pytest.fixture(scope="module")
-def mjx64(samples, reference):
-    """float64 ``quantities`` for every sample: one jitted, vmapped function (bodies from ``load_batch``)."""
+def tree64(samples, reference):
+    """float64 ``quantities`` (the fixed-tree path) for every sample: one jitted, vmapped function (bodies from ``load_batch``)."""
     return _run_batch(_quantities, samples, reference, jnp.float64)
+
+
+@pytest.fixture(scope="module")
+def mjx_ref64(samples, reference):
+    """The same through MJX's own passes (``quantities_mjx``), float64."""
+    return _run_batch(_quantities_mjx, samples, reference, jnp.float64)
 
 
 @pytest.fixture(scope="module")
@@ -195,9 +206,23 @@ def _assert_f32(got, ref, field):
 
 
 @pytest.mark.parametrize("field", FIELDS)
-def test_quantities_match_mujoco_c_float64(mjx64, reference, field):
+def test_quantities_match_mujoco_c_float64(tree64, reference, field):
     """Every field, 20 states each with its own random shape, gravity off and on: ≤ 1e-10."""
-    _assert_f64(mjx64[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
+    _assert_f64(tree64[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
+
+
+@pytest.mark.parametrize("field", FIELDS)
+def test_quantities_mjx_match_mujoco_c_float64(mjx_ref64, reference, field):
+    """The MJX path (the reference of the fixed-tree path) = MuJoCo C, the same tolerance."""
+    _assert_f64(mjx_ref64[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
+
+
+@pytest.mark.parametrize("field", FIELDS)
+def test_fixed_tree_matches_mjx(tree64, mjx_ref64, field):
+    """``quantities`` (dnd_jax.kinematic_tree + Eq. 1 + Newton–Euler) = MJX's passes on the
+    same states and shapes: agreement to rounding (relative 1e-12 of each field's scale)."""
+    got, ref = tree64[field], mjx_ref64[field]
+    assert np.abs(got - ref).max() <= 1e-12 * max(1.0, np.abs(ref).max()), field
 
 
 @pytest.mark.parametrize("field", PUBLIC_FIELDS)
@@ -207,9 +232,9 @@ def test_public_functions_match_mujoco_c_float32(public32, reference, field):
     _assert_f32(public32[field], _stack(reference, field), field)
 
 
-@pytest.mark.xfail(strict=True, reason="with jax_enable_x64 on, MJX's com_pos (cinert) and rne "
-                   "(qfrc_bias) promote a float32 model to float64: M, bias and Jacobians come out float64")
 def test_float32_body_gives_float32_outputs(public32):
+    """(MJX's com_pos and rne promote a float32 model to float64 under jax_enable_x64; the
+    tree path keeps the body's dtype.)"""
     assert all(dt == jnp.float32 for dt in public32["dtypes"].values()), public32["dtypes"]
 
 
@@ -230,12 +255,12 @@ def test_public_functions_and_wrappers_match_mujoco_c_float64(samples, reference
         _assert_f64(wrappers[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
 
 
-def test_shapes(mjx64):
+def test_shapes(tree64):
     shapes = {"M": (75, 75), "bias": (75,), "jac_site": (4, 3, 75), "jac_com": (24, 3, 75),
               "jacr_com": (24, 3, 75), "joints": (24, 3), "com": (24, 3), "site_pos": (4, 3),
               "xmat": (24, 3, 3), "mass": (24,), "inertia": (24, 3, 3)}
     for field, shape in shapes.items():
-        assert mjx64[field].shape == (N_SAMPLES, *shape), field
+        assert tree64[field].shape == (N_SAMPLES, *shape), field
 
 
 # ---------------------------------------------------------------------------------------------
@@ -334,24 +359,24 @@ def test_mass_matrix_is_dense(template):
 # The supplement's equations (§A) and properties of M
 
 
-def test_eq1_mass_matrix_from_jacobians(mjx64, reference):
+def test_eq1_mass_matrix_from_jacobians(tree64, reference):
     """Eq. 1: M = Σ_i m_i J_vᵀ J_v + J_ωᵀ I_c J_ω with I_c = R I Rᵀ (Eq. 15), R = ximat (MuJoCo's
     principal-axis inertial frame) and I = diag(body_inertia), all from MuJoCo C; MuJoCo adds the
     joints' armature (rotor inertia) to the diagonal, so it is added here too. The Jacobians are
     MJX's; the result must be MuJoCo C's M."""
     for k, ref in enumerate(reference):
-        jv, jw = mjx64["jac_com"][k], mjx64["jacr_com"][k]  # (24, 3, 75)
+        jv, jw = tree64["jac_com"][k], tree64["jacr_com"][k]  # (24, 3, 75)
         m_eq1 = (np.einsum("b,bia,bic->ac", ref["mass"], jv, jv)
                  + np.einsum("bia,bij,bjc->ac", jw, ref["inertia"], jw) + np.diag(ref["armature"]))
         np.testing.assert_allclose(m_eq1, ref["M"], rtol=0, atol=ATOL_F64, err_msg=f"sample {k}")
 
 
-def test_eq9_relative_angular_jacobian(mjx64, samples):
+def test_eq9_relative_angular_jacobian(tree64, samples):
     """Eq. 8–9: R_parentᵀ (J_ω(child) − J_ω(parent)) = [0 … W(β_i, γ_i) … 0], W in joint i's three
     columns; for the root (Eq. 10: its parent's J_ω is 0) J_ω(pelvis) = W(β_0, γ_0) in the world."""
     _, q, _ = samples
     for k in range(N_SAMPLES):
-        jw, xmat = mjx64["jacr_com"][k], mjx64["xmat"][k]
+        jw, xmat = tree64["jacr_com"][k], tree64["xmat"][k]
         w = np.asarray(rotations.euler_rate_matrix(jnp.asarray(q[k, C.POSE].reshape(C.N_JOINTS, 3))))
         for i, parent in enumerate(C.PARENTS):
             if parent < 0:
@@ -376,7 +401,7 @@ def test_joint_rotation_is_paper_euler(reference, samples):
             np.testing.assert_allclose(rel, expect[i], atol=1e-12, err_msg=f"sample {k}, {C.JOINT_NAMES[i]}")
 
 
-def test_eq14_root_linear_jacobian(mjx64, reference, samples):
+def test_eq14_root_linear_jacobian(tree64, reference, samples):
     """Eq. 14: the pelvis origin's linear Jacobian is [E, 0 … 0]: it moves 1:1 with the slide dofs
     and not at all with any hinge (the root hinges turn about it). Also q[0:3] is its position."""
     _, q, _ = samples
@@ -385,19 +410,19 @@ def test_eq14_root_linear_jacobian(mjx64, reference, samples):
     for k, ref in enumerate(reference):
         np.testing.assert_allclose(ref["jac_pelvis_origin"], expect, atol=1e-12, err_msg=f"C, sample {k}")
         # The same from MJX's COM Jacobians (Eq. 3 from COM to origin): J_o = J_c − [o − c]× J_ω.
-        o, c = mjx64["joints"][k, 0], mjx64["com"][k, 0]
-        j_origin = mjx64["jac_com"][k, 0] - np.asarray(rotations.skew(jnp.asarray(o - c))) @ mjx64["jacr_com"][k, 0]
+        o, c = tree64["joints"][k, 0], tree64["com"][k, 0]
+        j_origin = tree64["jac_com"][k, 0] - np.asarray(rotations.skew(jnp.asarray(o - c))) @ tree64["jacr_com"][k, 0]
         np.testing.assert_allclose(j_origin, expect, atol=1e-12, err_msg=f"MJX, sample {k}")
-        np.testing.assert_allclose(mjx64["joints"][k, 0], q[k, TRANS], atol=1e-12)
+        np.testing.assert_allclose(tree64["joints"][k, 0], q[k, TRANS], atol=1e-12)
         # The slides translate the whole body: every point's translation columns are E.
-        np.testing.assert_allclose(mjx64["jac_com"][k][:, :, TRANS], np.broadcast_to(np.eye(3), (24, 3, 3)), atol=1e-12)
-        np.testing.assert_allclose(mjx64["jac_site"][k][:, :, TRANS], np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-12)
+        np.testing.assert_allclose(tree64["jac_com"][k][:, :, TRANS], np.broadcast_to(np.eye(3), (24, 3, 3)), atol=1e-12)
+        np.testing.assert_allclose(tree64["jac_site"][k][:, :, TRANS], np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-12)
 
 
-def test_mass_matrix_symmetric_positive_definite(mjx64, reference):
+def test_mass_matrix_symmetric_positive_definite(tree64, reference):
     """Away from the root's gimbal lock (every sample but ``LOCK_SAMPLE``)."""
     for k in range(N_SAMPLES):
-        m = mjx64["M"][k]
+        m = tree64["M"][k]
         np.testing.assert_allclose(m, m.T, rtol=0, atol=1e-12 * np.abs(m).max(), err_msg=f"sample {k}")
         # The translation block is the total mass times E (every body moves 1:1 with the slides).
         np.testing.assert_allclose(m[TRANS, TRANS], reference[k]["mass"].sum() * np.eye(3), atol=1e-9)
@@ -407,14 +432,14 @@ def test_mass_matrix_symmetric_positive_definite(mjx64, reference):
         assert np.linalg.eigvalsh(m).min() > 0, f"sample {k}"
 
 
-def test_mass_matrix_at_gimbal_lock(mjx64, reference, samples):
+def test_mass_matrix_at_gimbal_lock(tree64, reference, samples):
     """At β_i = ±π/2 the Euler rates n with W(β_i, γ_i)·n = 0 move nothing (Eq. 9), so the only
     inertia left along n is the armature: (M − diag(armature)) n = 0. Without armature M would be
     singular there (a root seen side-on, body x along the frame's z, is such a pose); the root's
     armature (body.ROOT_ARMATURE) keeps M positive definite, with its smallest eigenvalue at the
     armature's scale."""
     _, q, _ = samples
-    m, armature = mjx64["M"][LOCK_SAMPLE], reference[LOCK_SAMPLE]["armature"]
+    m, armature = tree64["M"][LOCK_SAMPLE], reference[LOCK_SAMPLE]["armature"]
     for i in LOCKED_JOINTS:
         e = q[LOCK_SAMPLE, C.joint_slice(i)]
         w = np.asarray(rotations.euler_rate_matrix(jnp.asarray(e)))
@@ -429,11 +454,11 @@ def test_mass_matrix_at_gimbal_lock(mjx64, reference, samples):
     assert np.linalg.eigvalsh(m).min() > 0.5 * min(body.ROOT_ARMATURE, body.ARMATURE)
 
 
-def test_gravity_bias_is_minus_sum_jt_m_g(mjx64, reference):
+def test_gravity_bias_is_minus_sum_jt_m_g(tree64, reference):
     """Eq. 4 through MuJoCo's convention: bias(g) − bias(0) = −Σ_i J_v,iᵀ m_i g."""
     for k, ref in enumerate(reference):
-        h_g = -np.einsum("b,bia,i->a", ref["mass"], mjx64["jac_com"][k], ref["gravity"])
-        np.testing.assert_allclose(mjx64["bias_g"][k] - mjx64["bias"][k], h_g, atol=1e-9, err_msg=f"sample {k}")
+        h_g = -np.einsum("b,bia,i->a", ref["mass"], tree64["jac_com"][k], ref["gravity"])
+        np.testing.assert_allclose(tree64["bias_g"][k] - tree64["bias"][k], h_g, atol=1e-9, err_msg=f"sample {k}")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -75,7 +75,7 @@ class BenchConfig:
     peers: tuple = PEER_NAMES         # which peers to run
     peer_repeats: int = 10            # timed windows per peer, at most (same budget rule)
     model: bool = True                # time the networks and infer (guarded: may be skipped)
-    breakdown: bool = True            # time one step's parts apart (MJX quantities, the QP)
+    breakdown: bool = True            # time one step's parts apart (dynamics quantities, the QP)
     model_grad: bool = True           # fwd+bwd of the whole model window (its compile is the slowest)
     grad: bool = True                 # fwd+bwd of the rollout (batch 1 and grad_batch_sizes)
     model_batch_sizes: tuple = (1, 8, 64, 256)  # windows per call for the networks and the whole model
@@ -418,10 +418,11 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
 
 
 def bench_step_parts(bcfg: BenchConfig, window) -> dict:
-    """Batch-1 cost of a step's two big parts at the window's first state: every MJX quantity
-    (``dynamics.quantities``: M, h_c, COM and site Jacobians, inertias) and the constrained
-    update (``contact.project``, build + solve). The rest of a step is the difference between
-    the window's time / T and these two."""
+    """Batch-1 cost of a step's two big parts at the window's first state: every dynamics
+    quantity (``dynamics.quantities``: M, h_c, COM and site Jacobians, inertias; and the same
+    through MJX's passes, ``quantities_mjx``, for comparison) and the constrained update
+    (``contact.project``, build + solve). The rest of a step is the difference between the
+    window's time / T and the first and last of these."""
     from dnd_jax import contact, dynamics, forces
 
     dtype = DTYPES[bcfg.dtype]
@@ -430,13 +431,14 @@ def bench_step_parts(bcfg: BenchConfig, window) -> dict:
         inputs, init = to_device(window[0], dtype), to_device(window[1], dtype)
         fig_q, exe = measure(lambda b, q, qd: dynamics.quantities(b, q, qd), (body, init.q, init.qd), bcfg)
         Qs = exe(body, init.q, init.qd)
+        fig_mjx, _ = measure(lambda b, q, qd: dynamics.quantities_mjx(b, q, qd), (body, init.q, init.qd), bcfg)
         b = forces.contact_weights(inputs.p[0], bcfg.contact_mode)
         height = contact.world_points(Qs.site_pos, init.q[C.ROOT_TRANS], init.q_trans, init.R_cam)[:, 2]
         cfg = bcfg.rollout_config().qp_cfg
         args = (Qs.jac_site, height, init.R_cam, init.qd + 0.1, init.qd_trans, b, Qs.M)
         fig_p, _ = measure(lambda j, h, R_, v, vt, b_, M: contact.project(j, h, R_, v, vt, b_, 1.0 / bcfg.fps, M, cfg),
                            args, bcfg)
-    return {"quantities": fig_q, "contact_qp": fig_p}
+    return {"quantities": fig_q, "quantities_mjx": fig_mjx, "contact_qp": fig_p}
 
 
 def one_step_cost(bcfg: BenchConfig) -> dict:
@@ -777,7 +779,7 @@ def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
         bcfg, mj_model, window, save=lambda part: save({**result, "rollout": part}))
     save(result)
     if bcfg.breakdown:
-        log("one step's parts: MJX quantities, the contact QP")
+        log("one step's parts: dynamics quantities, the contact QP")
         result["rollout"]["step_parts"] = bench_step_parts(bcfg, window)
         save(result)
     log(f"peers {bcfg.peers}: checks ({bcfg.check_dtype}) and timing")
