@@ -80,7 +80,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import cho_solve
+
+from dnd_jax import linalg
 
 DEFAULT_ITERS = 24
 REG_REL_F64, REG_REL_F32 = 1e-12, 1e-6  # δ / max diag(S) of the factorisations (_refined_solve)
@@ -106,9 +107,9 @@ def _refined_solve(K, d, reg, r):
     """K⁻¹ r by the Cholesky factor of K + diag(δ d) and one refinement step against K itself:
     the error is O((δ/λ_min)²), and an exactly singular active block (two coincident rows)
     still factorises (its null-space split of y stays bounded; z and x do not see it)."""
-    L = jnp.linalg.cholesky(K + jnp.diag(jnp.where(d, reg, 0.0)))
-    s = cho_solve((L, True), r)
-    return s + cho_solve((L, True), r - K @ s)
+    L = linalg.cholesky(K + jnp.diag(jnp.where(d, reg, 0.0)))
+    s = linalg.cho_solve(L, r)
+    return s + linalg.cho_solve(L, r - K @ s)
 
 
 def _face_solve(S, c, l, u, lower, upper, reg):

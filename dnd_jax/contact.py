@@ -55,9 +55,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 from flax import struct
 
+from dnd_jax import linalg
 from dnd_jax.boxqp import DEFAULT_ITERS, solve_box_qp
 from dnd_jax.qp import solve_qp
 
@@ -157,11 +157,11 @@ def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig):
     m_tot = M[0, 0]  # the root-translation block of M is m_total · I
     if cfg.w_identity == 0.0:
         # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's factor when given.
-        L = jsl.cholesky(M, lower=True) if M_chol is None else M_chol
-        top = m_tot * jsl.cho_solve((L, True), A_q.T)
+        L = linalg.cholesky(M) if M_chol is None else M_chol
+        top = m_tot * linalg.cho_solve(L, A_q.T)
     else:
         W_q = M / m_tot + cfg.w_identity * jnp.eye(nv, dtype=M.dtype)
-        top = jsl.cho_solve((jsl.cholesky(W_q, lower=True), True), A_q.T)
+        top = linalg.cho_solve(linalg.cholesky(W_q), A_q.T)
     return jnp.concatenate([top, A_t.T / (1.0 + cfg.w_identity)], axis=0)
 
 

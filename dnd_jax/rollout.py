@@ -25,12 +25,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from flax import struct
 
 from dnd_jax import constants as C
-from dnd_jax import contact, dynamics, forces
+from dnd_jax import contact, dynamics, forces, linalg
 from dnd_jax.body import Body
 from dnd_jax.rotations import so3_exp
 
@@ -190,8 +189,8 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     M_chol = None
     if cfg.mode == "dynamics":
         rhs = tau + h_grf - h_g - h_c + inertial  # Eq. 9
-        M_chol, _ = jsl.cho_factor(Qs.M, lower=True)  # reused by the constrained update
-        qdd = jsl.cho_solve((M_chol, True), rhs)
+        M_chol = linalg.cholesky(Qs.M)  # reused by the constrained update
+        qdd = linalg.cho_solve(M_chol, rhs)
         if implicit:
             qdd = qdd / s_pd
             tau = tau - Qs.M @ ((s_pd - 1.0) * qdd)  # the PD torque applied: M (e − (s − 1) q̈)

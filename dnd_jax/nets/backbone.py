@@ -220,6 +220,14 @@ def _focal(intrinsics):
     return 0.5 * (intrinsics[0, 0] + intrinsics[1, 1])
 
 
+def _inverse3(K):
+    """K⁻¹ of a 3×3 matrix by its adjugate (rows r_i: K⁻¹ = [r₁×r₂, r₂×r₀, r₀×r₁] / det), in
+    elementwise ops: a batched LAPACK solve can hang on the CPU (``dnd_jax.linalg``).  → (3, 3)"""
+    r0, r1, r2 = K[0], K[1], K[2]
+    adj = jnp.stack([jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)], axis=1)
+    return adj / jnp.dot(r0, jnp.cross(r1, r2))
+
+
 def backbone_to_motion(outputs: BackboneOutputs, box, intrinsics, depth_half_range_m: float):
     """One frame: 2.5D joints + camera → 3D joints in the camera frame → q_kin by HybrIK.
 
@@ -246,8 +254,9 @@ def backbone_to_motion(outputs: BackboneOutputs, box, intrinsics, depth_half_ran
         v = cy + 0.5 * b * xy_n[..., 1]
         return jnp.stack([u, v, jnp.ones_like(u)], axis=-1)
 
-    rays = jnp.linalg.solve(K, pixels(uvd[:, :2]).T).T  # (24, 3) K⁻¹ (u, v, 1), z = 1
-    root_ray = jnp.linalg.solve(K, pixels(t))  # (3,) where the camera puts the root
+    K_inv = _inverse3(K)
+    rays = pixels(uvd[:, :2]) @ K_inv.T  # (24, 3) K⁻¹ (u, v, 1), z = 1
+    root_ray = K_inv @ pixels(t)  # (3,) where the camera puts the root
     placed = rays * (root_depth + rel_depth)[:, None]  # each joint at its own depth
     joints = placed - placed[C.JOINT["pelvis"]] + root_ray * root_depth
     q = ik.hybrik_cos_sin(joints, outputs.twist, outputs.betas)

@@ -1,0 +1,133 @@
+"""Cholesky factor and solve for the rollout's SPD systems, safe to ``vmap`` on the CPU.
+
+Why not ``jnp.linalg.cholesky`` and ``jax.scipy.linalg.cho_solve`` as they are: jaxlib 0.10's CPU
+LAPACK kernels split a batch of matrices over XLA's intra-op thread pool and then block until
+the pieces are done. When every thread of that pool is itself inside such a call (two
+independent batched solves, on a 2-core machine the pool has two threads), nothing is left to
+run the pieces and the process hangs for good, every thread in a futex wait. We met it as a
+training run and a benchmark that stopped making progress on the 2-core dev CPU; a two-solve
+reproducer (two independent batched triangular solves in a loop under ``vmap``) hung in 5 of 6
+runs with jaxlib 0.10.2, and in 0 of 6 when each matrix went to LAPACK on its own. jaxlib 0.11
+(the GPU machine's) no longer builds that path; 0.10.2 is the newest jaxlib for Python 3.11.
+
+So on the CPU, under ``vmap``, these functions hand LAPACK one matrix at a time
+(``jax.custom_batching.sequential_vmap``, a ``lax.map`` over the batch: on the 2-core CPU it
+ran the reproducer no slower than the batched call), and give their reverse-mode derivatives by
+``custom_vjp`` (``custom_vmap`` has none of its own), with the standard formulas below. On
+other backends they are the ``jnp``/``jax.scipy`` functions themselves.
+
+Derivatives (A = L Lᵀ symmetric positive definite; Φ(X) = the lower triangle of X with its
+diagonal halved)::
+
+    cholesky:   Ā = sym(L⁻ᵀ Φ(Lᵀ L̄) L⁻¹)                       (the transpose of dL = L Φ(L⁻¹ dA L⁻ᵀ))
+    cho_solve:  x = A⁻¹ B,   B̄ = A⁻¹ x̄,   L̄ = −tril((B̄ xᵀ + x B̄ᵀ) L)
+
+(``sym(X) = ½ (X + Xᵀ)``: A's tangent is symmetric; only L's lower triangle is read.)
+tests/test_linalg.py checks values and gradients against JAX's own functions.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+__all__ = ["cho_solve", "cholesky"]
+
+
+def _sequential() -> bool:
+    """Whether this trace targets the CPU (where batched LAPACK calls can hang, module docstring)."""
+    return jax.default_backend() == "cpu"
+
+
+@jax.custom_batching.sequential_vmap
+def _chol_one(A):
+    return jnp.linalg.cholesky(A)
+
+
+@jax.custom_batching.sequential_vmap
+def _lower_solve(L, B):  # L⁻¹ B
+    return solve_triangular(L, B, lower=True)
+
+
+@jax.custom_batching.sequential_vmap
+def _lower_t_solve(L, B):  # L⁻ᵀ B
+    return solve_triangular(L, B, lower=True, trans=1)
+
+
+def _sym(X):
+    return 0.5 * (X + jnp.swapaxes(X, -1, -2))
+
+
+def _phi(X):
+    """Lower triangle with the diagonal halved."""
+    return jnp.tril(X) - 0.5 * jnp.diag(jnp.diagonal(X))
+
+
+@jax.custom_vjp
+def _cholesky_seq(A):
+    return _chol_one(A)
+
+
+def _cholesky_fwd(A):
+    L = _chol_one(A)
+    return L, L
+
+
+def _cholesky_bwd(L, L_bar):
+    P = _phi(L.T @ L_bar)
+    G = _lower_t_solve(L, _lower_t_solve(L, P.T).T)  # L⁻ᵀ (L⁻ᵀ Pᵀ)ᵀ = L⁻ᵀ P L⁻¹
+    return (_sym(G),)
+
+
+_cholesky_seq.defvjp(_cholesky_fwd, _cholesky_bwd)
+
+
+def _solve_seq_raw(L, B):
+    return _lower_t_solve(L, _lower_solve(L, B))
+
+
+@jax.custom_vjp
+def _cho_solve_seq(L, B):
+    return _solve_seq_raw(L, B)
+
+
+def _cho_solve_fwd(L, B):
+    x = _solve_seq_raw(L, B)
+    return x, (L, x)
+
+
+def _cho_solve_bwd(res, x_bar):
+    L, x = res
+    B_bar = _solve_seq_raw(L, x_bar)
+    b2, x2 = (B_bar[:, None], x[:, None]) if B_bar.ndim == 1 else (B_bar, x)
+    outer = b2 @ x2.T
+    return -jnp.tril((outer + outer.T) @ L), B_bar
+
+
+_cho_solve_seq.defvjp(_cho_solve_fwd, _cho_solve_bwd)
+
+
+def _check(name, X, ndim):
+    if jnp.ndim(X) not in ndim:
+        raise ValueError(f"{name}: expected {' or '.join(map(str, ndim))} dimensions, got shape {jnp.shape(X)}")
+
+
+def cholesky(A):
+    """Lower Cholesky factor L of a symmetric positive definite A (n, n) (symmetrised first,
+    as ``jnp.linalg.cholesky``), zeros above the diagonal.  → (n, n)"""
+    _check("A", A, (2,))
+    A = jnp.asarray(A)
+    if not _sequential():
+        return jnp.linalg.cholesky(A)
+    return _cholesky_seq(_sym(A))
+
+
+def cho_solve(L, B):
+    """A⁻¹ B for A = L Lᵀ, L (n, n) lower (its upper triangle is not read), B (n,) or (n, k)."""
+    _check("L", L, (2,))
+    _check("B", B, (1, 2))
+    L, B = jnp.asarray(L), jnp.asarray(B)
+    if not _sequential():
+        return jax.scipy.linalg.cho_solve((L, True), B)
+    return _cho_solve_seq(jnp.tril(L), B)
