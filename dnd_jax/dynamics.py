@@ -1,4 +1,4 @@
-"""Dynamics quantities through MuJoCo MJX, in the paper's q layout (supplement §A, DESIGN §3).
+"""Dynamics quantities of the body's MJX model, in the paper's q layout (supplement §A, DESIGN §3).
 
 Every function takes one body and one state (callers ``vmap``); frames are those of q's root
 (the camera frame when q is camera-frame). The paper ↔ qpos permutation is applied here and
@@ -8,7 +8,7 @@ nowhere else (``body.paper_to_qpos``).
 name             shape              meaning
 ===============  =================  ==========================================================
 ``M``            (75, 75)           mass matrix (composite rigid body, supplement Eq. 1)
-``bias``         (75,)              C(q, q̇) (RNE), gravity off unless a gravity is given
+``bias``         (75,)              C(q, q̇) (Newton–Euler), gravity off unless one is given
 ``com``          (24, 3)            centre of mass of each SMPL body
 ``mass``         (24,)              mass of each SMPL body
 ``jac_com``      (24, 3, 75)        linear Jacobian of each body's COM, ``v_i = J q̇``
@@ -221,8 +221,7 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
         pos = kt.positions(body, qq)
         return (pos.jac_com @ qd, pos.jacr_com @ qd), pos
 
-    (v, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
-    del v
+    (_, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
     mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
     jac, jacr, inertia = pos.jac_com, pos.jacr_com, pos.inertia
     M = (jnp.einsum("b,bik,bil->kl", mass, jac, jac) + jnp.einsum("bik,bij,bjl->kl", jacr, inertia, jacr)

@@ -71,7 +71,7 @@ class Tree:
 def structure() -> Tree:
     """The tree of the template MJCF, checked to be the one this module assumes (else a
     ``RuntimeError`` naming what differs)."""
-    mj, _, body_id, site_id = _template("float64")
+    mj, _, body_id, site_id = _template(jnp.dtype(jnp.result_type(float)).name)  # only the C model and ids are read
     bid = np.asarray(body_id)
     smpl_of = {int(b): j for j, b in enumerate(bid)}
     parent = np.array([smpl_of.get(int(mj.body_parentid[b]), -1) for b in bid])
