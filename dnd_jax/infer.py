@@ -210,7 +210,10 @@ def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Mo
         it = tqdm(it, desc="windows", unit="win")
     for w in it:
         state, out = run(slice(w * win, min((w + 1) * win, T)), jnp.asarray(w == 0), state)
-        outs.append(jax.tree_util.tree_map(np.asarray, out))
+        outs.append(out)  # left on the device: the windows are dispatched without waiting
+    # One transfer of every window's outputs (27 arrays each), not one blocking copy per array:
+    # on a GPU each of those is a synchronisation.
+    outs = jax.device_get(outs)
     cat = lambda f: np.concatenate([f(o) for o in outs], axis=0)[:T]  # noqa: E731
     r = lambda name: cat(lambda o: getattr(o.rollout, name))  # noqa: E731
     g = cat(lambda o: o.g)

@@ -15,7 +15,9 @@ OUT=${1:?usage: train_all.sh OUT_DIR [EPOCHS] [TIME_LIMIT_S]}; E=${2:-16}; TL=${
 INIT=${INIT:-/nonexistent}
 mkdir -p "$OUT/runs"
 cmu=${CMU_DIR:+--cmu "$CMU_DIR"}
-python3 -m experiments.make_data --out "$OUT/data" $cmu --no-render --workers 16 --cameras 8 --overwrite \
+# make_data needs no GPU: JAX_PLATFORMS=cpu keeps its processes off the GPU the training runs share
+# (on an H100, crop rendering with GPU JAX beside the eight runs ran out of GPU memory, and so did AccNet).
+JAX_PLATFORMS=cpu python3 -m experiments.make_data --out "$OUT/data" $cmu --no-render --workers 16 --cameras 8 --overwrite \
   > "$OUT/make_data.log" 2>&1 || { tail "$OUT/make_data.log"; exit 1; }
 common="--data $OUT/data --epochs $E --batch-size 64 --time-limit $TL --pd implicit"
 want() { [ -z "${ONLY:-}" ] || [[ " $ONLY " == *" $1 "* ]]; }
@@ -36,7 +38,7 @@ train dnd_mediapipe $common --noise mediapipe $(init dnd)
 MEM=0.15 train dnd_paper $common --config paper
 # The backbone's data (rendered crops) is made while the dynamics runs compile.
 if want backbone; then
-  MUJOCO_GL=egl python3 -m experiments.make_data --out "$OUT/data_crops" $cmu --crop 64 --workers 12 --cameras 8 \
+  JAX_PLATFORMS=cpu MUJOCO_GL=egl python3 -m experiments.make_data --out "$OUT/data_crops" $cmu --crop 64 --workers 12 --cameras 8 \
     --overwrite > "$OUT/make_data_crops.log" 2>&1 || tail "$OUT/make_data_crops.log"
 fi
 train backbone --stage backbone --data "$OUT/data_crops" --epochs 30 --time-limit $((TL - 60)) --pd implicit $(init dnd)
