@@ -1,13 +1,15 @@
 """The README's main job: the bundled checkpoint on the bundled sample (a CMU walk rendered through
 a moving camera), metrics against its ground truth, outputs written.
 
-    python -m experiments.demo [--out demo_out] [--checkpoint DIR] [--video-path]
+    python -m experiments.demo [--out demo_out] [--checkpoint DIR] [--no-video]
 
-The physics networks of the bundled checkpoint were trained in the motion-only stage (see the
-README): the demo feeds them the sample's kinematic input — its ground-truth camera-frame motion
-with the authors' estimator noise (fixed seed) — through ``dnd_jax.infer_motion`` and prints
-MPJPE / ACCEL / foot sliding / ground penetration before and after physics. ``--video-path``
-also runs ``dnd_jax.infer`` on the video file itself (the backbone path) and reports its numbers.
+It runs ``dnd_jax.infer`` on the sample video (the backbone path, end to end) and prints MPJPE /
+PA-MPJPE / ACCEL / foot sliding / ground penetration of the backbone's kinematic estimate and of
+the physical motion. The physics networks of the bundled checkpoint were trained in the
+motion-only stage (see the README), so it also feeds them the input they were trained on — the
+sample's ground-truth camera-frame motion with the authors' estimator noise (fixed seed) —
+through ``dnd_jax.infer_motion`` and prints the same before and after physics; that motion is
+the one written (npz, rerun recording). ``--no-video`` skips the video path.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("demo_out"))
     p.add_argument("--checkpoint", type=Path, default=None, help="default: the bundled one")
-    p.add_argument("--video-path", action="store_true", help="also run infer() on the video (backbone path)")
+    p.add_argument("--no-video", action="store_true", help="skip infer() on the video (the backbone path)")
     args = p.parse_args(argv)
     from dnd_jax import jaxcache
 
@@ -56,12 +58,15 @@ def main(argv=None) -> None:
     S_kin_w = evaluate._cam_to_world(S_kin, gt["R_cam"], gt["cam_pos"])
     # The physical motion in the world: its own frame is gravity-aligned from the predicted g with
     # the first window's lowest foot on z = 0 (infer's convention); FS/GP are measured there.
-    rows = {"kinematic input": _metrics(J_kin, gt["joints_cam"], S_kin_w),
-            "D&D (physics)": _metrics(motion.joints_cam, gt["joints_cam"], motion.contact_pos_world)}
-    if args.video_path:
+    rows = {"noisy GT: kinematic input": _metrics(J_kin, gt["joints_cam"], S_kin_w),
+            "noisy GT: D&D (infer_motion)": _metrics(motion.joints_cam, gt["joints_cam"], motion.contact_pos_world)}
+    if not args.no_video:
         frames, _ = read_video(SAMPLE / "walk_sample.mp4")
         vm = dnd_jax.infer(frames, params, fps=fps, config=cfg, K=gt["K"], progress=True)
-        rows["infer(video) — backbone path"] = _metrics(vm.joints_cam, gt["joints_cam"], vm.contact_pos_world)
+        J_bb, S_bb = evaluate._fk(vm.betas, vm.q_kin)  # the backbone's own estimate, placed like the input
+        rows["video: backbone (kinematic)"] = _metrics(J_bb, gt["joints_cam"],
+                                                        evaluate._cam_to_world(S_bb, gt["R_cam"], gt["cam_pos"]))
+        rows["video: D&D (infer)"] = _metrics(vm.joints_cam, gt["joints_cam"], vm.contact_pos_world)
     args.out.mkdir(parents=True, exist_ok=True)
     export.save_npz(motion, args.out / "motion.npz")
     try:
@@ -74,10 +79,13 @@ def main(argv=None) -> None:
     print(f"\nsample: {SAMPLE / 'walk_sample.mp4'}  ({motion.n_frames} frames, {fps:g} fps)")
     print(f"{'':32s}" + "".join(f"{k:>10s}" for k in next(iter(rows.values()))))
     for name, r in rows.items():
-        print(f"{name:32s}" + "".join(f"{v:10.1f}" for v in r.values()))
+        print(f"{name:32s}" + "".join(f"{v:10.1f}" if np.isfinite(v) else f"{'n/a':>10s}" for v in r.values()))
     print("(mm; ACCEL mm/frame²)  contact prob mean:", np.round(motion.contact_prob.mean(0), 2))
+    if any(not np.isfinite(r["FS"]) for r in rows.values()):
+        print("(FS n/a: no foot point of that estimate came within 4 cm of the ground)")
     print(f"wrote {args.out / 'motion.npz'} and {rrd}")
-    (args.out / "metrics.json").write_text(json.dumps(rows, indent=1))
+    clean = {name: {k: (float(v) if np.isfinite(v) else None) for k, v in r.items()} for name, r in rows.items()}
+    (args.out / "metrics.json").write_text(json.dumps(clean, indent=1))
 
 
 if __name__ == "__main__":
