@@ -120,7 +120,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.scipy.linalg import cho_solve, lu_factor, lu_solve
+from jax.scipy.linalg import lu_factor, lu_solve
+
+from dnd_jax import linalg
 
 # ρ bounds and the equality-row detection tolerance are OSQP's defaults (scaled units).
 _RHO_MIN = 1e-6
@@ -285,11 +287,11 @@ def _admm(s: _Scaled, x, z, y, st: QPSettings):
     def run(carry, length):
         x, z, y, rho = carry
         R = rho_vec(rho)  # (m,)
-        chol = jnp.linalg.cholesky(s.Q + st.sigma * eye + s.A.T @ (R[:, None] * s.A))  # (A1)
+        chol = linalg.cholesky(s.Q + st.sigma * eye + s.A.T @ (R[:, None] * s.A))  # (A1)
 
         def it(_, xzy):
             x, z, y = xzy
-            xt = cho_solve((chol, True), st.sigma * x - s.c + s.A.T @ (R * z - y))  # (A1)
+            xt = linalg.cho_solve(chol, st.sigma * x - s.c + s.A.T @ (R * z - y))  # (A1)
             zt = s.A @ xt
             x_new = st.alpha * xt + (1 - st.alpha) * x                               # (A2)
             zh = st.alpha * zt + (1 - st.alpha) * z

@@ -3,7 +3,8 @@
 Prints the body's summary (mass, standing height, nq), the diagonal of M(q) standing, and times
 the work every rollout step needs, M (75, 75) plus the four contact-site Jacobians (4, 3, 75):
 
-- MJX under ``jax.jit``, batch 1, and ``jax.jit(jax.vmap(...))`` over a batch of states; the
+- ours (``dnd_jax.dynamics``, the fixed-tree pass over the body's MJX model) under ``jax.jit``,
+  batch 1, and ``jax.jit(jax.vmap(...))`` over a batch of states; the
   compile (trace + XLA) is reported apart from the steady state, the median of repeated calls
   after warm-up;
 - MuJoCo C doing the same work frame by frame: ``mj_kinematics``, ``mj_comPos``, ``mj_crb``,
@@ -40,7 +41,7 @@ EULER = ("α", "β", "γ")
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--batch", type=int, default=64, help="states per vmapped MJX call (and C frames per loop)")
+    p.add_argument("--batch", type=int, default=64, help="states per vmapped call (and C frames per loop)")
     p.add_argument("--repeats", type=int, default=30, help="timed calls per figure; the median is reported")
     p.add_argument("--seed", type=int, default=0, help="seed of the random poses around standing")
     p.add_argument("--cold", action="store_true", help="compile into a fresh cache (cold-compile figures)")
@@ -83,7 +84,7 @@ def _median_seconds(fn, repeats: int, warmup: int = 2) -> float:
     return statistics.median(times)
 
 
-def compile_mjx(b: body.Body, q1, qb):
+def compile_jitted(b: body.Body, q1, qb):
     """Trace and XLA-compile both functions, one after the other.  → {name: (compiled, seconds)}"""
     jobs = {"batch 1": (jax.jit(m_and_site_jacobians), q1),
             f"batch {qb.shape[0]}": (jax.jit(jax.vmap(m_and_site_jacobians, in_axes=(None, 0))), qb)}
@@ -140,7 +141,7 @@ def run(args: argparse.Namespace, cache: Path) -> dict:
           f"nq = nv = {b.mj_model.nv}, {C.N_JOINTS} bodies, {len(C.CONTACT_SITES)} contact sites, {dtype}")
 
     qb = jnp.asarray(q, dtype)
-    compiled = compile_mjx(b, q_stand, qb)
+    compiled = compile_jitted(b, q_stand, qb)
     name1, name_b = "batch 1", f"batch {args.batch}"
     mass, _ = compiled[name1][0](b, q_stand)
     diag = np.asarray(mass).diagonal()
@@ -157,8 +158,8 @@ def run(args: argparse.Namespace, cache: Path) -> dict:
 
     dev = jax.devices()[0]
     rows = [
-        ("MJX jit, batch 1", compiled[name1][1], run1, 1),
-        (f"MJX jit+vmap, batch {args.batch}", compiled[name_b][1], run_b, args.batch),
+        ("ours jit, batch 1", compiled[name1][1], run1, 1),
+        (f"ours jit+vmap, batch {args.batch}", compiled[name_b][1], run_b, args.batch),
         ("MuJoCo C, 1 frame", None, c_one, 1),
         (f"MuJoCo C, loop of {args.batch} frames", None, c_loop * args.batch, args.batch),
     ]

@@ -508,3 +508,24 @@ def test_bad_qd_raises(template, fn):
         f(template, np.zeros(75), np.zeros(76))
     with pytest.raises(ValueError, match="qd: expected finite"):
         f(template, np.zeros(75), np.full(75, np.nan))
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda mj, b: mj.body_quat.__setitem__(b, [np.cos(0.3), np.sin(0.3), 0.0, 0.0]), "body_quat"),
+    (lambda mj, b: mj.jnt_axis.__setitem__(mj.body_jntadr[b], [1.0, 0.0, 0.0]), "expected joints"),
+    (lambda mj, b: mj.jnt_pos.__setitem__(mj.body_jntadr[b], [0.0, 0.0, 0.01]), "anchored"),
+])
+def test_fixed_tree_rejects_a_tree_it_does_not_model(monkeypatch, change, match):
+    """``kinematic_tree.structure`` checks the MJCF against what the fixed-tree path assumes
+    (identity body frames, hinges z, y, x at the body origin): a model that differs is refused,
+    not silently computed wrong."""
+    import copy
+
+    from dnd_jax import kinematic_tree
+
+    mj, m, bid, sid = body._template("float64")
+    bad = copy.deepcopy(mj)
+    change(bad, int(bid[C.JOINT["L_knee"]]))
+    monkeypatch.setattr(kinematic_tree, "_template", lambda _name: (bad, m, bid, sid))
+    with pytest.raises(RuntimeError, match=match):
+        kinematic_tree.structure.__wrapped__()
