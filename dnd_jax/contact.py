@@ -99,18 +99,26 @@ def world_points(site_pos, q_root, q_trans, R_cam):
     return (site_pos - q_root) @ R_cam + q_trans
 
 
+def _total_mass(M, cfg: ContactQPConfig):
+    """The metric's scale m_tot = M[0, 0] for ``weight="mass"`` (the root-translation block of M
+    is m_total · I), None for ``"identity"``; checks ``cfg.weight`` and that M is given."""
+    if cfg.weight == "identity":
+        return None
+    if cfg.weight != "mass":
+        raise ValueError(f"weight: expected 'identity' or 'mass', got {cfg.weight!r}")
+    if M is None:
+        raise ValueError("M: weight 'mass' needs the mass matrix, got None")
+    return M[0, 0]
+
+
 def _metric(M, nv, dtype, cfg: ContactQPConfig):
     """W (n, n) of the objective (module docstring), n = nv + 3."""
-    if cfg.weight == "identity":
+    m_tot = _total_mass(M, cfg)
+    if m_tot is None:
         return jnp.eye(nv + N_TRAJ, dtype=dtype)
-    if cfg.weight == "mass":
-        if M is None:
-            raise ValueError("M: weight 'mass' needs the mass matrix, got None")
-        m_tot = M[0, 0]  # the root-translation block of M is m_total · I
-        W = jnp.zeros((nv + N_TRAJ, nv + N_TRAJ), dtype).at[:nv, :nv].set(M / m_tot)
-        W = W.at[nv:, nv:].set(jnp.eye(N_TRAJ, dtype=dtype))
-        return W + cfg.w_identity * jnp.eye(nv + N_TRAJ, dtype=dtype)
-    raise ValueError(f"weight: expected 'identity' or 'mass', got {cfg.weight!r}")
+    W = jnp.zeros((nv + N_TRAJ, nv + N_TRAJ), dtype).at[:nv, :nv].set(M / m_tot)
+    W = W.at[nv:, nv:].set(jnp.eye(N_TRAJ, dtype=dtype))
+    return W + cfg.w_identity * jnp.eye(nv + N_TRAJ, dtype=dtype)
 
 
 def _bounds(height, b, dt, cfg: ContactQPConfig):
@@ -148,13 +156,9 @@ def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig):
     """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by the Cholesky factor of W_q, the
     q̇_trans block (a multiple of I₃) by a division (module docstring)."""
     A_q, A_t = A[:, :nv], A[:, nv:]  # (m, nv), (m, 3)
-    if cfg.weight == "identity":
+    m_tot = _total_mass(M, cfg)
+    if m_tot is None:
         return A.T
-    if cfg.weight != "mass":
-        raise ValueError(f"weight: expected 'identity' or 'mass', got {cfg.weight!r}")
-    if M is None:
-        raise ValueError("M: weight 'mass' needs the mass matrix, got None")
-    m_tot = M[0, 0]  # the root-translation block of M is m_total · I
     if cfg.w_identity == 0.0:
         # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's factor when given.
         L = linalg.cholesky(M) if M_chol is None else M_chol

@@ -117,10 +117,7 @@ def dof_mask(m) -> np.ndarray:
     parent = np.asarray(m.body_parentid)
     if np.any(parent[1:] >= np.arange(1, parent.size)):
         raise ValueError("m.body_parentid: expected every parent before its child (MuJoCo's order)")
-    ancestor = np.eye(parent.size, dtype=bool)  # ancestor[b, a]: a is b or an ancestor of b
-    for b in range(1, parent.size):
-        ancestor[b] |= ancestor[parent[b]]
-    return ancestor[:, np.asarray(m.dof_bodyid)]
+    return kt.ancestors(parent)[:, np.asarray(m.dof_bodyid)]
 
 
 def _cross_cols(a, o):

@@ -90,13 +90,21 @@ def structure() -> Tree:
             raise RuntimeError(f"MJCF tree: body {C.JOINT_NAMES[j]}: expected joints {want} on axes {axes}")
     dof_body = np.concatenate([[0, 0, 0], np.repeat(np.arange(N), 3)])
     is_hinge = np.arange(C.NQ) >= 3
-    ancestor = np.eye(N, dtype=bool)  # ancestor[b, a]: a is b or an ancestor of b
-    for b in range(1, N):
-        ancestor[b] |= ancestor[parent[b]]
+    ancestor = ancestors(parent)
     site_body = np.array([smpl_of[int(mj.site_bodyid[s])] for s in site_id])
     i32 = lambda a: np.asarray(a, np.int32)  # noqa: E731  static gather indices (int32: also without x64)
     return Tree(parent=i32(parent), jump=tuple(i32(r) for r in _jumps(parent)), dof_body=i32(dof_body),
                 is_hinge=is_hinge, carries=ancestor[:, dof_body], site_body=i32(site_body))
+
+
+def ancestors(parent) -> np.ndarray:
+    """``anc[b, a]``: a is b or an ancestor of b, for a tree listed parents first (``parent[0]``,
+    the root's, is not read: −1 here, 0 for MuJoCo's world).  (n,) → (n, n) bool"""
+    parent = np.asarray(parent)
+    anc = np.eye(parent.size, dtype=bool)
+    for b in range(1, parent.size):
+        anc[b] |= anc[parent[b]]
+    return anc
 
 
 def _jumps(parent) -> tuple:

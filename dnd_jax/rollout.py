@@ -2,7 +2,8 @@
 
 One step (camera frame unless marked; DESIGN.md §4):
 
-1. dynamics quantities at (q_t, q̇_t) through MJX: M, h_c, COM and contact Jacobians;
+1. dynamics quantities at (q_t, q̇_t) (``dynamics.quantities``, the fixed-tree pass over the body's
+   MJX model): M, h_c, COM and contact Jacobians;
 2. forces: PD torque with the attentive target (Eq. 7–8; by default evaluated at the next state,
    ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
    inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
