@@ -219,10 +219,8 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
         return (pos.jac_com @ qd, pos.jacr_com @ qd), pos
 
     (_, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
-    mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
+    mass, M = _mass_matrix(body, pos)
     jac, jacr, inertia = pos.jac_com, pos.jacr_com, pos.inertia
-    M = (jnp.einsum("b,bik,bil->kl", mass, jac, jac) + jnp.einsum("bik,bij,bjl->kl", jacr, inertia, jacr)
-         + jnp.diag(m.dof_armature.astype(dt)[C.PAPER_FROM_QPOS]))  # Eq. 1 + MuJoCo's armature
     force = mass[:, None] * (dv - g)  # Newton at each COM
     torque = jnp.einsum("bij,bj->bi", inertia, dw) + jnp.cross(w, jnp.einsum("bij,bj->bi", inertia, w))  # Euler
     bias = jnp.einsum("bik,bi->k", jac, force) + jnp.einsum("bik,bi->k", jacr, torque)
@@ -231,10 +229,22 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
                       xmat=pos.frames.rot, inertia=inertia)
 
 
+def _mass_matrix(body: Body, pos: kt.Positions):
+    """Body masses (24,) and M (75, 75) = Σ m J ᵀJ + J_rᵀ I J_r + diag(armature) (Eq. 1, MuJoCo's
+    armature) from the positions' COM Jacobians and world inertias."""
+    m = body.model
+    dt = m.body_mass.dtype
+    mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
+    jac, jacr = pos.jac_com, pos.jacr_com
+    M = (jnp.einsum("b,bik,bil->kl", mass, jac, jac) + jnp.einsum("bik,bij,bjl->kl", jacr, pos.inertia, jacr)
+         + jnp.diag(m.dof_armature.astype(dt)[C.PAPER_FROM_QPOS]))
+    return mass, M
+
+
 def mass_matrix(body: Body, q):
     """Mass matrix M(q), paper layout (supplement Eq. 1).  (75,) → (75, 75)."""
     check_state("q", q)
-    return quantities(body, q, jnp.zeros_like(jnp.asarray(q))).M
+    return _mass_matrix(body, kt.positions(body, q))[1]
 
 
 def bias_force(body: Body, q, qd, gravity=None):
