@@ -55,6 +55,11 @@ residual ``‖z − Π(z − κ ∘ y)‖∞`` (κ = diag(S)), zero iff (K) hold
 active-set / semismooth-Newton iteration, all rows switched at once, cycles on ~40 % of these
 problems: their S is far from an M-matrix.)
 
+On a GPU the forward solve runs as one Pallas kernel per problem (``dnd_jax.boxqp_pallas``:
+the same steps, the face systems by the sweep operator on a register tile instead of library
+Cholesky calls, no trip to the host per step); ``kernel="auto"`` picks it there and this
+module's XLA path elsewhere. The derivative below serves both.
+
 Derivatives (implicit function theorem on (A1) at the returned active set; ``jax.custom_vjp``)
 -----------------------------------------------------------------------------------------------
 With the active set fixed, ``S_dd y_d = b_d − c_d`` and ``y_f = 0`` give
@@ -125,14 +130,26 @@ def _residual(S, l, u, y, z):
     return jnp.max(jnp.abs(z - jnp.clip(z - jnp.diagonal(S) * y, l, u)), initial=0.0)
 
 
+def _regulariser_rel(dtype) -> float:
+    """REG_REL for ``dtype``: δ / max diag(S)."""
+    return REG_REL_F64 if jnp.finfo(dtype).bits >= 64 else REG_REL_F32
+
+
 def _regulariser(S):
     """δ = REG_REL × max diag(S) (a constant for the derivative).  → ()"""
-    rel = REG_REL_F64 if jnp.finfo(S.dtype).bits >= 64 else REG_REL_F32
-    return rel * jax.lax.stop_gradient(jnp.max(jnp.diagonal(S)))
+    return _regulariser_rel(S.dtype) * jax.lax.stop_gradient(jnp.max(jnp.diagonal(S)))
 
 
-def _solve(iters, S, c, l, u):
-    """Steps 1–3 from z = Π(c), until (K) or ``iters`` steps.  → (y, z, lower, upper, steps)"""
+def _solve(iters, kernel, S, c, l, u):
+    """Steps 1–3 from z = Π(c), until (K) or ``iters`` steps.  → (y, z, lower, upper, steps)
+
+    ``kernel`` (static, resolved by ``resolve_kernel``): "xla" (below) or "pallas" / "interpret"
+    (the same steps in one Pallas kernel, ``dnd_jax.boxqp_pallas``)."""
+    if kernel != "xla":
+        from dnd_jax import boxqp_pallas
+
+        return boxqp_pallas.solve(S, c, l, u, iters=iters, rel=_regulariser_rel(S.dtype),
+                                  interpret=kernel == "interpret")
     reg = _regulariser(S)
     fixed = l == u  # never dropped: any multiplier sign is right
     lower, upper = c < l, c > u
@@ -170,18 +187,18 @@ def _solve(iters, S, c, l, u):
     return y, z, lower, upper, steps
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _box_qp(iters, S, c, l, u):
-    return _solve(iters, S, c, l, u)
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _box_qp(iters, kernel, S, c, l, u):
+    return _solve(iters, kernel, S, c, l, u)
 
 
-def _box_qp_fwd(iters, S, c, l, u):
-    out = _solve(iters, S, c, l, u)
+def _box_qp_fwd(iters, kernel, S, c, l, u):
+    out = _solve(iters, kernel, S, c, l, u)
     y, _, lower, upper, _ = out
     return out, (S, y, lower, upper)
 
 
-def _box_qp_bwd(iters, saved, cts):
+def _box_qp_bwd(iters, kernel, saved, cts):
     """(D): one solve with K(d) of the returned working set (z's cotangent: z = c + S y)."""
     S, y, lower, upper = saved
     y_bar = cts[0] + S @ cts[1]  # z = c + S y
@@ -192,6 +209,23 @@ def _box_qp_bwd(iters, saved, cts):
 
 
 _box_qp.defvjp(_box_qp_fwd, _box_qp_bwd)
+
+
+KERNELS = ("auto", "xla", "pallas", "interpret")
+
+
+def resolve_kernel(kernel: str, m: int) -> str:
+    """The forward solver for an (m, m) problem: ``"auto"`` → the Pallas kernel on a GPU (one
+    launch per problem instead of library calls per step, ``dnd_jax.boxqp_pallas``), the XLA
+    path elsewhere; ``"interpret"`` runs the kernel's program through Pallas's interpreter (tests
+    on the CPU)."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
+    if kernel == "auto":
+        from dnd_jax.boxqp_pallas import MAX_TILE, tile_size
+
+        return "pallas" if jax.default_backend() == "gpu" and tile_size(m) <= MAX_TILE else "xla"
+    return kernel
 
 
 def _prepare(S, c, l, u, iters):
@@ -215,26 +249,28 @@ def _prepare(S, c, l, u, iters):
     return 0.5 * (S + S.T), c, l, u, int(iters)
 
 
-def solve_box_qp(S, c, l, u, *, iters: int = DEFAULT_ITERS):
+def solve_box_qp(S, c, l, u, *, iters: int = DEFAULT_ITERS, kernel: str = "auto"):
     """Solve (B) ``min_z ½ (z − c)ᵀ S⁻¹ (z − c) s.t. l ≤ z ≤ u``; returns ``y = S⁻¹ (z* − c)``.
 
     Args:
       S: (m, m) symmetric positive definite (symmetrised if not). c: (m,). l, u: (m,), l ≤ u,
         ±inf allowed for open sides.
       iters: active-set steps (1–3 of the module docstring), static.
+      kernel: the forward solver, static: "auto" (the Pallas kernel on a GPU, else "xla"),
+        "xla", "pallas" or "interpret" (``resolve_kernel``). The derivative is rule (D) for all.
     Returns:
       y: (m,), differentiable w.r.t. S, c, l, u (reverse mode, rule (D)); ``z* = c + S y``.
     """
     S, c, l, u, iters = _prepare(S, c, l, u, iters)
-    return _box_qp(iters, S, c, l, u)[0]
+    return _box_qp(iters, resolve_kernel(kernel, S.shape[0]), S, c, l, u)[0]
 
 
-def solve_box_qp_with_info(S, c, l, u, *, iters: int = DEFAULT_ITERS) -> BoxQPInfo:
+def solve_box_qp_with_info(S, c, l, u, *, iters: int = DEFAULT_ITERS, kernel: str = "auto") -> BoxQPInfo:
     """``solve_box_qp`` with z, the active set and the KKT residual (a ``BoxQPInfo``)."""
     S, c, l, u, iters = _prepare(S, c, l, u, iters)
-    y, z, lower, upper, steps = _box_qp(iters, S, c, l, u)
+    y, z, lower, upper, steps = _box_qp(iters, resolve_kernel(kernel, S.shape[0]), S, c, l, u)
     res = _residual(*(jax.lax.stop_gradient(v) for v in (S, l, u, y, z)))
     return BoxQPInfo(y=y, z=z, lower=lower, upper=upper, residual=res, steps=steps)
 
 
-__all__ = ["BoxQPInfo", "DEFAULT_ITERS", "solve_box_qp", "solve_box_qp_with_info"]
+__all__ = ["BoxQPInfo", "DEFAULT_ITERS", "KERNELS", "resolve_kernel", "solve_box_qp", "solve_box_qp_with_info"]

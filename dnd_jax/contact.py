@@ -83,6 +83,9 @@ class ContactQPConfig:
     # full 78-variable QP by dnd_jax.qp (the old path, same solution).
     solver: str = struct.field(pytree_node=False, default="box")
     box_iters: int = struct.field(pytree_node=False, default=DEFAULT_ITERS)  # active-set steps ("box")
+    # the box QP's forward solver ("box"): "auto" = one Pallas kernel per problem on a GPU
+    # (dnd_jax.boxqp_pallas), the XLA path elsewhere; or "xla", "pallas", "interpret"
+    box_kernel: str = struct.field(pytree_node=False, default="auto")
 
 
 def world_velocity_rows(jac_site, R_cam):
@@ -152,7 +155,14 @@ def build_qp(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
     return W, -W @ x0, A, lo.reshape(-1), hi.reshape(-1)
 
 
-def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig):
+def shares_mass_solve(cfg: ContactQPConfig) -> bool:
+    """Whether the box solver needs M⁻¹ A_qᵀ (mass metric, ``w_identity = 0``): then a caller that
+    solves with M anyway (the rollout's Eq. 9) can solve for these 12 columns in the same pass
+    and hand them to ``project`` (``Minv_AqT``)."""
+    return cfg.solver == "box" and cfg.weight == "mass" and cfg.w_identity == 0.0
+
+
+def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig, Minv_AqT=None):
     """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by the Cholesky factor of W_q, the
     q̇_trans block (a multiple of I₃) by a division (module docstring)."""
     A_q, A_t = A[:, :nv], A[:, nv:]  # (m, nv), (m, 3)
@@ -160,9 +170,11 @@ def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig):
     if m_tot is None:
         return A.T
     if cfg.w_identity == 0.0:
-        # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's factor when given.
-        L = linalg.cholesky(M) if M_chol is None else M_chol
-        top = m_tot * linalg.cho_solve(L, A_q.T)
+        # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's factor (or solve) when given.
+        if Minv_AqT is None:
+            L = linalg.cholesky(M) if M_chol is None else M_chol
+            Minv_AqT = linalg.cho_solve(L, A_q.T)
+        top = m_tot * Minv_AqT
     else:
         W_q = M / m_tot + cfg.w_identity * jnp.eye(nv, dtype=M.dtype)
         top = linalg.cho_solve(linalg.cholesky(W_q), A_q.T)
@@ -179,12 +191,14 @@ class Projection(NamedTuple):
 
 
 def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
-            cfg: ContactQPConfig = ContactQPConfig(), M_chol=None) -> Projection:
+            cfg: ContactQPConfig = ContactQPConfig(), M_chol=None, Minv_AqT=None) -> Projection:
     """Main paper Eq. 15 as a QP: (q̇', q̇'_trans) → (q̇*, q̇*_trans, A x*).
 
     Shapes as ``build_qp``; ``M_chol`` (nv, nv), optional: the lower Cholesky factor of M
     (only its lower triangle is read) to spare a second factorisation ("box" solver, mass
-    metric with ``w_identity = 0``). Returns a ``Projection``."""
+    metric with ``w_identity = 0``); ``Minv_AqT`` (nv, m), optional, for the same case:
+    M⁻¹ A_qᵀ itself, A_q the q̇ columns of ``world_velocity_rows(jac_site, R_cam)`` (rows
+    j·3 + axis), which spares the two triangular solves too. Returns a ``Projection``."""
     if cfg.solver not in SOLVERS:
         raise ValueError(f"cfg.solver: expected one of {SOLVERS}, got {cfg.solver!r}")
     nc, _, nv = jac_site.shape
@@ -197,10 +211,10 @@ def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
         # x* − x' = W⁻¹ Aᵀ y, so A (x* − x') = S y with S = A W⁻¹ Aᵀ (full row rank A).
         y = jnp.linalg.solve(A @ jnp.linalg.solve(Q, A.T), A @ (x - x0))
     else:
-        WiAt = _metric_inv_rows(A, M, M_chol, nv, cfg)  # (n, m)
+        WiAt = _metric_inv_rows(A, M, M_chol, nv, cfg, Minv_AqT)  # (n, m)
         S = A @ WiAt                                     # (m, m)
         lo, hi = _bounds(height, b, dt, cfg)
-        y = solve_box_qp(S, A @ x0, lo.reshape(-1), hi.reshape(-1), iters=cfg.box_iters)
+        y = solve_box_qp(S, A @ x0, lo.reshape(-1), hi.reshape(-1), iters=cfg.box_iters, kernel=cfg.box_kernel)
         x = x0 + WiAt @ y
     return Projection(qd=x[:nv], qd_trans=x[nv:], vel_world=(A @ x).reshape(nc, 3), impulse=y.reshape(nc, 3))
 

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dnd_jax import checkpoint as ckpt_lib
@@ -180,7 +179,7 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         est = mp_frontend.estimate(frames, K=K, fps=fps)  # every frame: its tracker wants them all
         q_kin_all = np.asarray(resample_q(est.q_kin, fps, model_fps), np.float32)
         valid = np.asarray(est.valid, bool)[model_rate_frames(T, fps, model_fps)]
-        betas = jnp.asarray(est.betas, jnp.float32)
+        betas = np.asarray(est.betas, np.float32)
         T = q_kin_all.shape[0]
         step = _window_step_motion(config)
     else:
@@ -190,18 +189,21 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         valid = np.ones(T, bool)
         step = _window_step(config)
 
+    # Host (NumPy) arguments: they travel with the jitted call; no eager device op per window.
     if frontend == "mediapipe":
-        run = lambda sl, first, state: step(params, jnp.asarray(_pad(q_kin_all[sl], win)), betas, state, first)  # noqa: E731
+        run = lambda sl, first, state: step(params, _pad(q_kin_all[sl], win), betas, state, first)  # noqa: E731
     else:
+        boxes32, K32 = boxes3.astype(np.float32), K.astype(np.float32)
         run = lambda sl, first, state: step(  # noqa: E731
-            params, _pad(crops_all[sl], win), jnp.asarray(_pad(boxes3[sl], win), jnp.float32),
-            jnp.asarray(K, jnp.float32), state, first)
+            params, _pad(crops_all[sl], win), _pad(boxes32[sl], win), K32, state, first)
     return _run_windows(run, T, win, valid, model_fps, progress)
 
 
 def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Motion:
     """Roll ``run(slice, first, state) → (state, WindowOutputs)`` over the windows; → Motion."""
-    state = model_lib.blank_state()
+    # On the device like the carried states that follow (the same jit cache entry for every
+    # window); a plain transfer, no device op.
+    state = jax.device_put(model_lib.blank_state())
     outs = []
     it = range(-(-T // win))
     if progress:
@@ -209,7 +211,7 @@ def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Mo
 
         it = tqdm(it, desc="windows", unit="win")
     for w in it:
-        state, out = run(slice(w * win, min((w + 1) * win, T)), jnp.asarray(w == 0), state)
+        state, out = run(slice(w * win, min((w + 1) * win, T)), np.asarray(w == 0), state)
         outs.append(out)  # left on the device: the windows are dispatched without waiting
     # One transfer of every window's outputs (27 arrays each), not one blocking copy per array:
     # on a GPU each of those is a synchronisation.
@@ -253,5 +255,5 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     step = _window_step_motion(config)
     win = config.window
     T = q_kin.shape[0]
-    run = lambda sl, first, state: step(params, jnp.asarray(_pad(q_kin[sl], win)), jnp.asarray(betas), state, first)  # noqa: E731
+    run = lambda sl, first, state: step(params, _pad(q_kin[sl], win), betas, state, first)  # noqa: E731
     return _run_windows(run, T, win, np.ones(T, bool), model_fps, progress)

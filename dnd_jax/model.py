@@ -229,9 +229,10 @@ def forward_window(params, cfg: ModelConfig, crops, boxes, K, state, key=None, *
 
 
 def blank_state(dtype=jnp.float32) -> rollout.RolloutState:
-    """A placeholder carry for the first window (replaced when ``first`` is True)."""
-    z = jnp.zeros(C.NQ, dtype)
-    return rollout.initial_state(z, z, jnp.zeros(3, dtype), jnp.eye(3, dtype=dtype))
+    """A placeholder carry for the first window (replaced when ``first`` is True); host (NumPy)
+    arrays, so making one launches nothing on a GPU (they travel with the jitted call)."""
+    z = lambda n: np.zeros(n, dtype)  # noqa: E731
+    return rollout.RolloutState(q=z(C.NQ), qd=z(C.NQ), q_trans=z(3), qd_trans=z(3), R_cam=np.eye(3, dtype=dtype))
 
 
 def count_params(params) -> int:

@@ -35,6 +35,7 @@ from dnd_jax.body import Body
 from dnd_jax.rotations import so3_exp
 
 MODES = ("dynamics", "acc", "vel")
+GPU_UNROLL = 4  # RolloutConfig.unroll's auto value on a GPU (H100: 4 → 5.35, 1 → 6.44, 16 → 5.57 ms/window)
 
 
 @struct.dataclass
@@ -55,10 +56,19 @@ class RolloutConfig:
     mode: str = struct.field(pytree_node=False, default="dynamics")    # dynamics | acc | vel
     gain_scaling: str = struct.field(pytree_node=False, default="inertia")  # inertia | torque (Eq. 8 as printed)
     pd: str = struct.field(pytree_node=False, default="implicit")  # implicit (stable PD) | explicit (inertia gains)
+    # frames per iteration of the compiled scan (jax.lax.scan's unroll; the motion is the same):
+    # 0 = auto, 4 on a GPU (fewer loop trips to the host: benchmarks/NOTES.md), 1 elsewhere
+    unroll: int = struct.field(pytree_node=False, default=0)
 
     @property
     def dt(self) -> float:
         return 1.0 / (self.fps * self.substeps)
+
+    def scan_unroll(self) -> int:
+        """``unroll`` resolved for the backend being traced for (0 → 4 on a GPU, else 1)."""
+        if self.unroll:
+            return self.unroll
+        return GPU_UNROLL if jax.default_backend() == "gpu" else 1
 
 
 @struct.dataclass
@@ -187,11 +197,19 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
                                          **rot)
     else:
         inertial = jnp.zeros_like(tau)
-    M_chol = None
+    # Camera orientation from ω_ine (the pseudocode's rot_cam + w_ine·dt, exactly).
+    R_next = so3_exp(-x["omega_ine"] * dt) @ R_cam
+    M_chol = Minv_AqT = None
     if cfg.mode == "dynamics":
         rhs = tau + h_grf - h_g - h_c + inertial  # Eq. 9
         M_chol = linalg.cholesky(Qs.M)  # reused by the constrained update
-        qdd = linalg.cho_solve(M_chol, rhs)
+        if cfg.qp and contact.shares_mass_solve(cfg.qp_cfg):
+            # One pass of triangular solves for Eq. 9 and the QP's M⁻¹ A_qᵀ (12 columns).
+            A_q = contact.world_velocity_rows(Qs.jac_site, R_next)[..., :C.NQ].reshape(-1, C.NQ)
+            sol = linalg.cho_solve(M_chol, jnp.concatenate([rhs[:, None], A_q.T], axis=1))
+            qdd, Minv_AqT = sol[:, 0], sol[:, 1:]
+        else:
+            qdd = linalg.cho_solve(M_chol, rhs)
         if implicit:
             qdd = qdd / s_pd
             tau = tau - Qs.M @ ((s_pd - 1.0) * qdd)  # the PD torque applied: M (e − (s − 1) q̈)
@@ -200,8 +218,6 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         qd_new = qd + x["qdd"] * dt
     else:  # "vel"
         qd_new = x["qdd"]
-    # Camera orientation from ω_ine (the pseudocode's rot_cam + w_ine·dt, exactly).
-    R_next = so3_exp(-x["omega_ine"] * dt) @ R_cam
     # Eq. 10: trajectory forward dynamics in the world frame.
     m = jnp.sum(Qs.mass) if cfg.traj_mass == "total" else Qs.mass[C.JOINT["pelvis"]]
     if cfg.mode == "dynamics":
@@ -213,7 +229,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     if cfg.qp:  # Eq. 15; the projection also returns the points' world velocities A x*
         qd_new, qd_trans_new, vel_world, impulse = contact.project(
             Qs.jac_site, sites_world[:, 2], R_next, qd_new, qd_trans_new, b, dt, Qs.M, cfg.qp_cfg,
-            M_chol=M_chol)
+            M_chol=M_chol, Minv_AqT=Minv_AqT)
         f_qp = contact.constraint_force(impulse, jnp.sum(Qs.mass), dt)
     else:
         rows = contact.world_velocity_rows(Qs.jac_site, R_next)  # (nc, 3, nv + 3)
@@ -245,6 +261,8 @@ def rollout(body: Body, inputs: RolloutInputs, init: RolloutState, cfg: RolloutC
         raise ValueError(f"cfg.mode: expected one of {MODES}, got {cfg.mode!r}")
     if cfg.contact_mode not in forces.CONTACT_MODES:
         raise ValueError(f"cfg.contact_mode: expected one of {forces.CONTACT_MODES}, got {cfg.contact_mode!r}")
+    if not isinstance(cfg.unroll, int) or isinstance(cfg.unroll, bool) or cfg.unroll < 0:
+        raise ValueError(f"cfg.unroll: expected an int ≥ 0 (0 = auto), got {cfg.unroll!r}")
     if cfg.contact_mode == "gumbel" and key is None:
         raise ValueError("key: contact_mode 'gumbel' needs a PRNG key, got None")
     _check_inputs(inputs, init)
@@ -280,7 +298,7 @@ def rollout(body: Body, inputs: RolloutInputs, init: RolloutState, cfg: RolloutC
         state, recs = jax.lax.scan(sub, state, x["keys"])
         return state, jax.tree_util.tree_map(lambda r: r[0], recs)  # record the frame's first substep
 
-    final, recs = jax.lax.scan(frame, init, xs)
+    final, recs = jax.lax.scan(frame, init, xs, unroll=min(cfg.scan_unroll(), T))
     return final, RolloutOutputs(**recs)
 
 

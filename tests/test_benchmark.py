@@ -129,6 +129,20 @@ def test_torch_peer_equals_the_mujoco_c_peer():
         assert np.abs(a.q - a.q[0]).max() > 1e-2  # the window moves
 
 
+def test_backend_settings_name_their_same_run_baselines():
+    """Each speed setting that differs from the plain program gets a batch-1 baseline config
+    with that setting undone (on this CPU: the box QP's XLA path, and auto unroll is 1)."""
+    settings, variants = timing._backend_settings(timing.BenchConfig().rollout_config())
+    assert settings == {"box_qp_kernel": "xla", "scan_unroll": 1} and variants == {}
+    cfg = timing.BenchConfig().rollout_config().replace(unroll=4)
+    cfg = cfg.replace(qp_cfg=cfg.qp_cfg.replace(box_kernel="pallas"))
+    settings, variants = timing._backend_settings(cfg)
+    assert settings == {"box_qp_kernel": "pallas", "scan_unroll": 4}
+    assert set(variants) == {"xla_qp", "unroll_1", "xla_qp_unroll_1"}
+    assert variants["xla_qp_unroll_1"].unroll == 1 and variants["xla_qp_unroll_1"].qp_cfg.box_kernel == "xla"
+    assert variants["unroll_1"].qp_cfg.box_kernel == "pallas" and variants["xla_qp"].unroll == 4
+
+
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="contact_mode"):
         timing.BenchConfig(contact_mode="gumbel")

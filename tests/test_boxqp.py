@@ -259,6 +259,64 @@ def test_vmap_gradient_equals_unbatched():
             np.testing.assert_allclose(np.asarray(batched[k][i]), np.asarray(one[k]), rtol=1e-10, atol=1e-12)
 
 
+def test_pallas_kernel_on_contact_problems_equals_qpsolvers(states):
+    """The GPU kernel's program (``kernel="interpret"``: the same Pallas kernel run by Pallas's
+    interpreter on the CPU) inside ``contact.project`` on the 48 contact states: daqp's solution
+    of the full 78-variable QP, and the XLA path's active sets and step counts."""
+    cfgs = {k: contact.ContactQPConfig(box_kernel=k) for k in ("interpret", "xla")}
+    f = {k: jax.jit(jax.vmap(lambda j, h, R, v, vt, b, M, c=c: contact.project(j, h, R, v, vt, b, DT, M, c)))
+         for k, c in cfgs.items()}
+    out, ref_out = f["interpret"](*_args(states)), f["xla"](*_args(states))
+    for i in range(N_STATES):
+        a = _args(states, i)
+        Q, c, A, l, u = (np.array(v) for v in contact.build_qp(*a[:6], DT, a[6], cfgs["xla"]))
+        x = np.concatenate([np.asarray(out.qd[i]), np.asarray(out.qd_trans[i])])
+        ref = _reference(Q, c, A, l, u, "daqp")
+        err = np.linalg.norm(x - ref) / np.linalg.norm(ref)
+        assert err <= TOL, f"state {i}: relative error {err:.2e}"
+    np.testing.assert_allclose(np.asarray(out.impulse), np.asarray(ref_out.impulse), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("m", [5, 12, 20])
+def test_pallas_kernel_box_qp_equals_qpsolvers(m):
+    """(B) by the kernel for sizes that pad to a 16- and a 32-row tile, with open sides and
+    fixed rows (l = u): daqp's z*, (K) proved, and the XLA path's working set and step count."""
+    rng = np.random.default_rng(11 + m)
+    for trial in range(8):
+        G = rng.normal(size=(m, m + 2))
+        S = G @ G.T + 0.1 * np.eye(m)
+        c = 2 * rng.normal(size=m)
+        half = rng.choice([0.3, 0.6, 5.0], size=m)
+        centre = 0.2 * rng.normal(size=m)
+        l, u = centre - half, centre + half
+        l[rng.uniform(size=m) < 0.2] = -np.inf
+        if trial % 2:
+            u[0] = l[0] = 0.1  # a fixed row
+        H = np.linalg.inv(S)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            z_ref = qpsolvers.solve_qp(0.5 * (H + H.T), -H @ c, lb=l, ub=u, solver="daqp")
+        got = boxqp.solve_box_qp_with_info(S, c, l, u, kernel="interpret")
+        xla = boxqp.solve_box_qp_with_info(S, c, l, u, kernel="xla")
+        np.testing.assert_allclose(np.asarray(got.z), z_ref, atol=1e-9 * max(np.abs(z_ref).max(), 1.0))
+        assert float(got.residual) < 1e-10
+        assert int(got.steps) == int(xla.steps)
+        assert np.array_equal(np.asarray(got.lower), np.asarray(xla.lower))
+        assert np.array_equal(np.asarray(got.upper), np.asarray(xla.upper))
+
+
+def test_pallas_kernel_lowers_to_triton_for_cuda():
+    """The kernel is accepted by Pallas's Triton lowering (cross-lowered for CUDA here, with no
+    GPU): every operation it uses has a Triton rule, batched too (one program per problem)."""
+    S, c, l, u = (jnp.asarray(v, jnp.float32) for v in _random_box(np.random.default_rng(3)))
+    one = jax.jit(lambda *a: boxqp.solve_box_qp(*a, kernel="pallas"))
+    text = one.trace(S, c, l, u).lower(lowering_platforms=("cuda",)).as_text()
+    assert "__gpu$xla.gpu.triton" in text or "triton_kernel_call" in text
+    many = jax.jit(jax.vmap(lambda *a: boxqp.solve_box_qp(*a, kernel="pallas")))
+    batch = tuple(jnp.stack([v] * 3) for v in (S, c, l, u))
+    assert many.trace(*batch).lower(lowering_platforms=("cuda",)).as_text().count("triton") >= 1
+
+
 def test_bad_arguments_raise():
     S, c, l, u = _random_box(np.random.default_rng(0))
     with pytest.raises(ValueError, match="S: expected shape"):
@@ -269,6 +327,8 @@ def test_bad_arguments_raise():
         boxqp.solve_box_qp(S, c, u + 1.0, u)
     with pytest.raises(ValueError, match="iters"):
         boxqp.solve_box_qp(S, c, l, u, iters=0)
+    with pytest.raises(ValueError, match="kernel: expected one of"):
+        boxqp.solve_box_qp(S, c, l, u, kernel="cuda")
     with pytest.raises(ValueError, match="cfg.solver"):
         contact.project(jnp.zeros((4, 3, 75)), jnp.zeros(4), jnp.eye(3), jnp.zeros(75), jnp.zeros(3),
                         jnp.ones(4), DT, jnp.eye(75), contact.ContactQPConfig(solver="osqp"))

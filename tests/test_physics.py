@@ -411,6 +411,22 @@ def test_projection_keeps_contacts_still_and_above_ground(body):
     assert np.abs(vf[in_contact]).max() > 10 * CFG_QP.qp_cfg.eps
 
 
+def test_gpu_settings_change_no_motion(body):
+    """The GPU's speed settings — the scan unrolled 4 frames per iteration and the box QP's
+    Pallas kernel (run by Pallas's interpreter here) — give the default program's motion, whose
+    QPs match qpsolvers and whose dynamics match MuJoCo C (the tests around this one)."""
+    inp, st = _walk_inputs(body, np.random.default_rng(5))
+    key = jax.random.PRNGKey(1)
+    _, ref = _run(CFG_QP)(body, inp, st, key)
+    fast = CFG_QP.replace(unroll=4, qp_cfg=CFG_QP.qp_cfg.replace(box_kernel="interpret"))
+    _, out = _run(fast)(body, inp, st, key)
+    assert CFG_QP.scan_unroll() == 1 and fast.scan_unroll() == 4  # this CPU: auto is 1
+    np.testing.assert_allclose(np.asarray(out.q), np.asarray(ref.q), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(out.q_trans), np.asarray(ref.q_trans), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(out.constraint_force_world), np.asarray(ref.constraint_force_world),
+                               rtol=1e-8, atol=1e-8)
+
+
 def test_rollout_gradient_finite_and_matches_fd(body):
     """∂loss/∂(every input) through a 16-frame rollout with QP and Gumbel contacts: finite, and
     equal to central finite differences along random directions (float64)."""
@@ -460,6 +476,8 @@ def test_bad_inputs_raise(body):
         R.rollout(body, inp, st, R.RolloutConfig(contact_mode="gumbel"))
     with pytest.raises(ValueError, match="cfg.mode"):
         R.rollout(body, inp, st, R.RolloutConfig(mode="teleport"))
+    with pytest.raises(ValueError, match="cfg.unroll"):
+        R.rollout(body, inp, st, R.RolloutConfig(unroll=-1))
 
 
 def test_rollout_qps_match_qpsolvers(body):

@@ -368,6 +368,26 @@ def batched(fn, grad: bool):
     return lambda body, inputs, state: g(inputs, body, state)
 
 
+def _backend_settings(cfg: R.RolloutConfig) -> tuple[dict, dict]:
+    """What ``cfg``'s "auto" settings resolve to on this backend (the box QP's forward solver,
+    the scan's unroll), and the configs with each of them undone where it differs from the
+    plain one (a same-run baseline for the batch-1 figure)."""
+    from dnd_jax import boxqp
+
+    kernel = boxqp.resolve_kernel(cfg.qp_cfg.box_kernel, 3 * C.N_CONTACTS) if cfg.qp else "none"
+    unroll = cfg.scan_unroll()
+    settings = {"box_qp_kernel": kernel, "scan_unroll": unroll}
+    xla = cfg.replace(qp_cfg=cfg.qp_cfg.replace(box_kernel="xla"))
+    variants = {}
+    if kernel not in ("xla", "none"):
+        variants["xla_qp"] = xla
+    if unroll != 1:
+        variants["unroll_1"] = cfg.replace(unroll=1)
+    if len(variants) == 2:
+        variants["xla_qp_unroll_1"] = xla.replace(unroll=1)
+    return settings, variants
+
+
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
                   ) -> tuple[dict, dict]:
     """Our rollout at ``bcfg.dtype``: batch-1 latency and the batched sweep, forward first
@@ -390,6 +410,10 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             fig, executables["no_qp"] = measure(rollout_fn(bcfg.rollout_config(qp=False)),
                                                 (body, inputs, init), bcfg)
             out["batch1_no_qp"] = {"fwd": fig}
+        out["settings"], variants = _backend_settings(cfg)
+        if variants:  # the same program without this backend's speed settings, in the same run
+            out["batch1_without"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
+                                     for name, c in variants.items()}
         cache: dict[int, tuple] = {}
 
         def args(b):
@@ -825,6 +849,10 @@ def format_table(res: dict) -> str:
     if "batch1_no_qp" in ro:
         f = ro["batch1_no_qp"]["fwd"]
         lines.append(f"  {'fwd, no QP':32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
+    for name, f in ro.get("batch1_without", {}).items():
+        lines.append(f"  {'fwd, ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
+    if "settings" in ro:
+        lines.append(f"  (settings: {ro['settings']})")
     for name, f in ro.get("step_parts", {}).items():
         lines.append(f"  {'one step: ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
     lines += ["", f"{'rollout, batched':20s} {'B':>6s} {'compile s':>9s} {'ms/call':>10s} {'ms/window':>10s} "
