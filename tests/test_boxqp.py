@@ -206,6 +206,15 @@ def _random_box(rng, m=12):
     return S, c, l, u
 
 
+def _daqp_box(S, c, l, u):
+    """(B) by daqp: min ½ (z − c)ᵀ S⁻¹ (z − c), l ≤ z ≤ u.  → z*"""
+    H = np.linalg.inv(S)
+    H = 0.5 * (H + H.T)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return qpsolvers.solve_qp(H, -H @ c, lb=l, ub=u, solver="daqp")
+
+
 def test_box_qp_equals_qpsolvers_and_gradients_fd():
     """(B) itself: z* = daqp on min ½(z−c)ᵀS⁻¹(z−c), l ≤ z ≤ u (some sides open), and the
     VJP (D) w.r.t. S, c, l, u = central differences."""
@@ -213,11 +222,7 @@ def test_box_qp_equals_qpsolvers_and_gradients_fd():
     solve = jax.jit(lambda S, c, l, u: boxqp.solve_box_qp_with_info(S, c, l, u))
     for _ in range(20):
         S, c, l, u = _random_box(rng)
-        H = np.linalg.inv(S)
-        H = 0.5 * (H + H.T)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            z_ref = qpsolvers.solve_qp(H, -H @ c, lb=l, ub=u, solver="daqp")
+        z_ref = _daqp_box(S, c, l, u)
         info = solve(S, c, l, u)
         np.testing.assert_allclose(np.asarray(info.z), z_ref, atol=1e-9 * np.abs(z_ref).max())
         assert float(info.residual) < 1e-10
@@ -283,19 +288,10 @@ def test_pallas_kernel_box_qp_equals_qpsolvers(m):
     fixed rows (l = u): daqp's z*, (K) proved, and the XLA path's working set and step count."""
     rng = np.random.default_rng(11 + m)
     for trial in range(8):
-        G = rng.normal(size=(m, m + 2))
-        S = G @ G.T + 0.1 * np.eye(m)
-        c = 2 * rng.normal(size=m)
-        half = rng.choice([0.3, 0.6, 5.0], size=m)
-        centre = 0.2 * rng.normal(size=m)
-        l, u = centre - half, centre + half
-        l[rng.uniform(size=m) < 0.2] = -np.inf
+        S, c, l, u = _random_box(rng, m)
         if trial % 2:
             u[0] = l[0] = 0.1  # a fixed row
-        H = np.linalg.inv(S)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            z_ref = qpsolvers.solve_qp(0.5 * (H + H.T), -H @ c, lb=l, ub=u, solver="daqp")
+        z_ref = _daqp_box(S, c, l, u)
         got = boxqp.solve_box_qp_with_info(S, c, l, u, kernel="interpret")
         xla = boxqp.solve_box_qp_with_info(S, c, l, u, kernel="xla")
         np.testing.assert_allclose(np.asarray(got.z), z_ref, atol=1e-9 * max(np.abs(z_ref).max(), 1.0))
