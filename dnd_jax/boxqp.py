@@ -214,17 +214,20 @@ _box_qp.defvjp(_box_qp_fwd, _box_qp_bwd)
 KERNELS = ("auto", "xla", "pallas", "interpret")
 
 
-def resolve_kernel(kernel: str, m: int) -> str:
-    """The forward solver for an (m, m) problem: ``"auto"`` → the Pallas kernel on a GPU (one
-    launch per problem instead of library calls per step, ``dnd_jax.boxqp_pallas``), the XLA
-    path elsewhere; ``"interpret"`` runs the kernel's program through Pallas's interpreter (tests
-    on the CPU)."""
+def resolve_kernel(kernel: str, m: int, dtype=jnp.float32) -> str:
+    """The forward solver for an (m, m) problem in ``dtype``: ``"auto"`` → the Pallas kernel on a
+    GPU in float32 (one launch per problem instead of library calls per step,
+    ``dnd_jax.boxqp_pallas``; float32 is what was run there), the XLA path otherwise;
+    ``"pallas"`` asks for the kernel whatever the dtype (it needs a GPU: Pallas's Triton
+    backend); ``"interpret"`` runs the kernel's program through Pallas's interpreter (tests on
+    the CPU)."""
     if kernel not in KERNELS:
         raise ValueError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
     if kernel == "auto":
         from dnd_jax.boxqp_pallas import MAX_TILE, tile_size
 
-        return "pallas" if jax.default_backend() == "gpu" and tile_size(m) <= MAX_TILE else "xla"
+        gpu32 = jax.default_backend() == "gpu" and jnp.dtype(dtype) == jnp.float32
+        return "pallas" if gpu32 and tile_size(m) <= MAX_TILE else "xla"
     return kernel
 
 
@@ -256,19 +259,19 @@ def solve_box_qp(S, c, l, u, *, iters: int = DEFAULT_ITERS, kernel: str = "auto"
       S: (m, m) symmetric positive definite (symmetrised if not). c: (m,). l, u: (m,), l ≤ u,
         ±inf allowed for open sides.
       iters: active-set steps (1–3 of the module docstring), static.
-      kernel: the forward solver, static: "auto" (the Pallas kernel on a GPU, else "xla"),
+      kernel: the forward solver, static: "auto" (the Pallas kernel on a GPU in float32, else "xla"),
         "xla", "pallas" or "interpret" (``resolve_kernel``). The derivative is rule (D) for all.
     Returns:
       y: (m,), differentiable w.r.t. S, c, l, u (reverse mode, rule (D)); ``z* = c + S y``.
     """
     S, c, l, u, iters = _prepare(S, c, l, u, iters)
-    return _box_qp(iters, resolve_kernel(kernel, S.shape[0]), S, c, l, u)[0]
+    return _box_qp(iters, resolve_kernel(kernel, S.shape[0], S.dtype), S, c, l, u)[0]
 
 
 def solve_box_qp_with_info(S, c, l, u, *, iters: int = DEFAULT_ITERS, kernel: str = "auto") -> BoxQPInfo:
     """``solve_box_qp`` with z, the active set and the KKT residual (a ``BoxQPInfo``)."""
     S, c, l, u, iters = _prepare(S, c, l, u, iters)
-    y, z, lower, upper, steps = _box_qp(iters, resolve_kernel(kernel, S.shape[0]), S, c, l, u)
+    y, z, lower, upper, steps = _box_qp(iters, resolve_kernel(kernel, S.shape[0], S.dtype), S, c, l, u)
     res = _residual(*(jax.lax.stop_gradient(v) for v in (S, l, u, y, z)))
     return BoxQPInfo(y=y, z=z, lower=lower, upper=upper, residual=res, steps=steps)
 

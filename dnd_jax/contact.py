@@ -83,8 +83,8 @@ class ContactQPConfig:
     # full 78-variable QP by dnd_jax.qp (the old path, same solution).
     solver: str = struct.field(pytree_node=False, default="box")
     box_iters: int = struct.field(pytree_node=False, default=DEFAULT_ITERS)  # active-set steps ("box")
-    # the box QP's forward solver ("box"): "auto" = one Pallas kernel per problem on a GPU
-    # (dnd_jax.boxqp_pallas), the XLA path elsewhere; or "xla", "pallas", "interpret"
+    # the box QP's forward solver ("box"): "auto" = one Pallas kernel per problem on a GPU in
+    # float32 (dnd_jax.boxqp_pallas), the XLA path otherwise; or "xla", "pallas", "interpret"
     box_kernel: str = struct.field(pytree_node=False, default="auto")
 
 

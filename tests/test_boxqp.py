@@ -313,6 +313,17 @@ def test_pallas_kernel_lowers_to_triton_for_cuda():
     assert many.trace(*batch).lower(lowering_platforms=("cuda",)).as_text().count("triton") >= 1
 
 
+def test_auto_kernel_rule(monkeypatch):
+    """"auto" takes the Pallas kernel only on a GPU, in float32 (what ran there), for tiles up to
+    MAX_TILE; the XLA path otherwise (this CPU)."""
+    assert boxqp.resolve_kernel("auto", 12, jnp.float32) == "xla"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert boxqp.resolve_kernel("auto", 12, jnp.float32) == "pallas"
+    assert boxqp.resolve_kernel("auto", 12, jnp.float64) == "xla"
+    assert boxqp.resolve_kernel("auto", 65, jnp.float32) == "xla"
+    assert boxqp.resolve_kernel("interpret", 12) == "interpret"
+
+
 def test_bad_arguments_raise():
     S, c, l, u = _random_box(np.random.default_rng(0))
     with pytest.raises(ValueError, match="S: expected shape"):

@@ -368,13 +368,13 @@ def batched(fn, grad: bool):
     return lambda body, inputs, state: g(inputs, body, state)
 
 
-def _backend_settings(cfg: R.RolloutConfig) -> tuple[dict, dict]:
+def _backend_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> tuple[dict, dict]:
     """What ``cfg``'s "auto" settings resolve to on this backend (the box QP's forward solver,
     the scan's unroll), and the configs with each of them undone where it differs from the
     plain one (a same-run baseline for the batch-1 figure)."""
     from dnd_jax import boxqp
 
-    kernel = boxqp.resolve_kernel(cfg.qp_cfg.box_kernel, 3 * C.N_CONTACTS) if cfg.qp else "none"
+    kernel = boxqp.resolve_kernel(cfg.qp_cfg.box_kernel, 3 * C.N_CONTACTS, dtype) if cfg.qp else "none"
     unroll = cfg.scan_unroll()
     settings = {"box_qp_kernel": kernel, "scan_unroll": unroll}
     xla = cfg.replace(qp_cfg=cfg.qp_cfg.replace(box_kernel="xla"))
@@ -410,7 +410,7 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             fig, executables["no_qp"] = measure(rollout_fn(bcfg.rollout_config(qp=False)),
                                                 (body, inputs, init), bcfg)
             out["batch1_no_qp"] = {"fwd": fig}
-        out["settings"], variants = _backend_settings(cfg)
+        out["settings"], variants = _backend_settings(cfg, dtype)
         if variants:  # the same program without this backend's speed settings, in the same run
             out["batch1_without"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
                                      for name, c in variants.items()}
