@@ -7,7 +7,8 @@ One step (camera frame unless marked; DESIGN.md §4):
 2. forces: PD torque with the attentive target (Eq. 7–8; by default evaluated at the next state,
    ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
    inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
-3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` by Cholesky (Eq. 9);
+3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` by Cholesky (Eq. 9; the
+   same triangular solves also give the contact QP's M⁻¹ A_qᵀ, ``contact.shares_mass_solve``);
 4. camera orientation ``R_cam ← exp(−[ω_ine dt]) R_cam``;
 5. trajectory forward dynamics ``q̈_trans = R_camᵀ (η + ĥ_grf[0:3] − h_g[0:3]) / m`` (Eq. 10,
    world frame; m = total mass by default, the paper's root mass as an option);
@@ -17,6 +18,9 @@ One step (camera frame unless marked; DESIGN.md §4):
 Frame t's outputs describe the state at t and the forces applied from t to t+1, so a window of
 T frames takes T steps and its final carry is the first state of the next window (``infer``
 chains windows this way). The last step uses the last attention row (there is no frame T).
+
+The scan runs ``RolloutConfig.unroll`` frames per compiled loop iteration (auto: 4 on a GPU,
+where each iteration of a loop is a trip to the host; 1 elsewhere): the same motion.
 
 Modes (``RolloutConfig.mode``): ``"dynamics"`` (D&D), ``"acc"`` (AccNet: q̈ given) and ``"vel"``
 (VelNet: q̇ given) drive the same integrator (supplement §E).
@@ -35,7 +39,7 @@ from dnd_jax.body import Body
 from dnd_jax.rotations import so3_exp
 
 MODES = ("dynamics", "acc", "vel")
-GPU_UNROLL = 4  # RolloutConfig.unroll's auto value on a GPU (H100: 4 → 5.35, 1 → 6.44, 16 → 5.57 ms/window)
+GPU_UNROLL = 4  # RolloutConfig.unroll's auto value on a GPU (H100 benchmark: 5.09 ms/window vs 5.84 at 1; 16: slower, benchmarks/NOTES.md)
 
 
 @struct.dataclass
