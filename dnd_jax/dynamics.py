@@ -27,7 +27,15 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
 
 * the mass matrix (supplement Eq. 1) ``M = Σ_b m_b J_bᵀ J_b + J_{r,b}ᵀ I_b J_{r,b} + diag(armature)``
   — the sum MuJoCo's composite-rigid-body pass (``mj_crb``) evaluates recursively, plus the
-  armature it adds to the diagonal;
+  armature it adds to the diagonal. We regroup it the same way, without the recursion: with
+  s_k = (ω, v_O) the spatial axis of dof k (its body's angular Jacobian column and the velocity
+  of the body-fixed point at the origin), each body's spatial inertia about the origin
+  ``I_O = [[I + m [c]ₓᵀ[c]ₓ, m [c]ₓ], [−m [c]ₓ, m 1]]`` and the composite inertia of a subtree
+  ``I^c_b = Σ_{d ∈ subtree(b)} I_O,d`` (one product with the static descendant matrix),
+  ``M_kl = s_kᵀ I^c_{b(l)} s_l`` where k's body is l's or an ancestor of it, its transpose
+  where l's is k's ancestor, and 0 between branches (Featherstone 2008, ch. 6: M has the tree's
+  sparsity). One 75 × 6 × 75 product instead of Eq. 1's 24 products of (6, 75) Jacobians:
+  ≈ 14× fewer multiplications;
 * the bias by Newton–Euler at each COM with q̈ = 0 (what ``mj_rne`` computes): with
   ``v = J q̇``, ``ω = J_r q̇`` and the velocity-product accelerations ``J̇ q̇``, ``J̇_r q̇`` (the
   forward-mode derivative of ``q ↦ J(q) q̇`` along q̇),
@@ -52,6 +60,7 @@ from dnd_jax import constants as C
 from dnd_jax import kinematic_tree as kt
 from dnd_jax.body import Body, paper_to_qpos
 from dnd_jax.mjx_backend import mjx
+from dnd_jax.rotations import skew
 
 
 @struct.dataclass
@@ -229,15 +238,33 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
                       xmat=pos.frames.rot, inertia=inertia)
 
 
+def _crb_structure():
+    """Static index sets of the composite-rigid-body form (module docstring), from the fixed tree:
+    ``desc`` (24, 24) d ∈ subtree(b) as ``desc[b, d]``; ``upper`` (75, 75) k's body is l's or an
+    ancestor of it; ``dof_body`` (75,) int32."""
+    tree = kt.structure()
+    desc = kt.ancestors(tree.parent).T
+    dof_body = np.asarray(tree.dof_body, np.int32)
+    return desc, np.asarray(tree.carries)[dof_body, :].T, dof_body
+
+
 def _mass_matrix(body: Body, pos: kt.Positions):
-    """Body masses (24,) and M (75, 75) = Σ m J ᵀJ + J_rᵀ I J_r + diag(armature) (Eq. 1, MuJoCo's
-    armature) from the positions' COM Jacobians and world inertias."""
+    """Body masses (24,) and M (75, 75) of Eq. 1 plus MuJoCo's armature, by its composite-rigid-
+    body form (module docstring) from the positions' COM Jacobians, COMs and world inertias."""
     m = body.model
     dt = m.body_mass.dtype
     mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
-    jac, jacr = pos.jac_com, pos.jacr_com
-    M = (jnp.einsum("b,bik,bil->kl", mass, jac, jac) + jnp.einsum("bik,bij,bjl->kl", jacr, pos.inertia, jacr)
-         + jnp.diag(m.dof_armature.astype(dt)[C.PAPER_FROM_QPOS]))
+    desc, upper, dof_body = _crb_structure()
+    cx = skew(pos.com)  # (24, 3, 3) [c]ₓ
+    mc = mass[:, None, None] * cx
+    I_O = jnp.concatenate([jnp.concatenate([pos.inertia + jnp.swapaxes(cx, -1, -2) @ mc, mc], -1),
+                           jnp.concatenate([-mc, mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
+    I_c = jnp.einsum("bd,dij->bij", jnp.asarray(desc, dt), I_O)  # (24, 6, 6) composite inertias
+    k = np.arange(C.NQ)
+    w = pos.jacr_com[dof_body, :, k]  # (75, 3) each dof's world axis (0 for the slides)
+    s_axes = jnp.concatenate([w, pos.jac_com[dof_body, :, k] - jnp.cross(w, pos.com[dof_body])], -1)  # (75, 6)
+    X = s_axes @ jnp.einsum("lij,lj->li", I_c[dof_body], s_axes).T  # X[k, l] = s_kᵀ I^c_{b(l)} s_l
+    M = jnp.where(upper, X, jnp.where(upper.T, X.T, 0.0)) + jnp.diag(m.dof_armature.astype(dt)[C.PAPER_FROM_QPOS])
     return mass, M
 
 
