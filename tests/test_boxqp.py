@@ -267,7 +267,7 @@ def test_vmap_gradient_equals_unbatched():
 def test_pallas_kernel_on_contact_problems_equals_qpsolvers(states):
     """The GPU kernel's program (``kernel="interpret"``: the same Pallas kernel run by Pallas's
     interpreter on the CPU) inside ``contact.project`` on the 48 contact states: daqp's solution
-    of the full 78-variable QP, and the XLA path's active sets and step counts."""
+    of the full 78-variable QP, and the XLA path's multipliers."""
     cfgs = {k: contact.ContactQPConfig(box_kernel=k) for k in ("interpret", "xla")}
     f = {k: jax.jit(jax.vmap(lambda j, h, R, v, vt, b, M, c=c: contact.project(j, h, R, v, vt, b, DT, M, c)))
          for k, c in cfgs.items()}
