@@ -28,8 +28,8 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
 * the mass matrix (supplement Eq. 1) ``M = Σ_b m_b J_bᵀ J_b + J_{r,b}ᵀ I_b J_{r,b} + diag(armature)``
   — the sum MuJoCo's composite-rigid-body pass (``mj_crb``) evaluates recursively, plus the
   armature it adds to the diagonal. We regroup it the same way, without the recursion: with
-  s_k = (ω, v_O) the spatial axis of dof k (its body's angular Jacobian column and the velocity
-  of the body-fixed point at the origin), each body's spatial inertia about the origin
+  s_k = (ω, v_O) the spatial axis of dof k (its world axis a, and the velocity of the body-fixed
+  point at the origin: x × a for a hinge anchored at x, a for a slide), each body's spatial inertia about the origin
   ``I_O = [[I + m [c]ₓᵀ[c]ₓ, m [c]ₓ], [−m [c]ₓ, m 1]]`` and the composite inertia of a subtree
   ``I^c_b = Σ_{d ∈ subtree(b)} I_O,d`` (one product with the static descendant matrix),
   ``M_kl = s_kᵀ I^c_{b(l)} s_l`` where k's body is l's or an ancestor of it, its transpose
@@ -50,6 +50,8 @@ were measured to be most of a step's time at batch 1 (benchmarks/NOTES.md, Chang
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -238,32 +240,35 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
                       xmat=pos.frames.rot, inertia=inertia)
 
 
+@functools.lru_cache(maxsize=None)
 def _crb_structure():
     """Static index sets of the composite-rigid-body form (module docstring), from the fixed tree:
     ``desc`` (24, 24) d ∈ subtree(b) as ``desc[b, d]``; ``upper`` (75, 75) k's body is l's or an
-    ancestor of it; ``dof_body`` (75,) int32."""
+    ancestor of it."""
     tree = kt.structure()
-    desc = kt.ancestors(tree.parent).T
-    dof_body = np.asarray(tree.dof_body, np.int32)
-    return desc, np.asarray(tree.carries)[dof_body, :].T, dof_body
+    return kt.ancestors(tree.parent).T, tree.carries[tree.dof_body, :].T
 
 
 def _mass_matrix(body: Body, pos: kt.Positions):
     """Body masses (24,) and M (75, 75) of Eq. 1 plus MuJoCo's armature, by its composite-rigid-
-    body form (module docstring) from the positions' COM Jacobians, COMs and world inertias."""
+    body form (module docstring) from the dofs' world axes and anchors, the COMs and the world
+    inertias."""
     m = body.model
     dt = m.body_mass.dtype
     mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
-    desc, upper, dof_body = _crb_structure()
+    desc, upper = _crb_structure()
+    tree = kt.structure()
     cx = skew(pos.com)  # (24, 3, 3) [c]ₓ
     mc = mass[:, None, None] * cx
     I_O = jnp.concatenate([jnp.concatenate([pos.inertia + jnp.swapaxes(cx, -1, -2) @ mc, mc], -1),
                            jnp.concatenate([-mc, mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
     I_c = jnp.einsum("bd,dij->bij", jnp.asarray(desc, dt), I_O)  # (24, 6, 6) composite inertias
-    k = np.arange(C.NQ)
-    w = pos.jacr_com[dof_body, :, k]  # (75, 3) each dof's world axis (0 for the slides)
-    s_axes = jnp.concatenate([w, pos.jac_com[dof_body, :, k] - jnp.cross(w, pos.com[dof_body])], -1)  # (75, 6)
-    X = s_axes @ jnp.einsum("lij,lj->li", I_c[dof_body], s_axes).T  # X[k, l] = s_kᵀ I^c_{b(l)} s_l
+    # s_k = (ω, v_O): a hinge turns about its axis a through its anchor x (v_O = x × a), a slide
+    # translates along its axis.
+    fr, hinge = pos.frames, tree.is_hinge[:, None]
+    s_axes = jnp.concatenate([jnp.where(hinge, fr.axes, 0.0),
+                              jnp.where(hinge, jnp.cross(fr.anchors, fr.axes), fr.axes)], -1)  # (75, 6)
+    X = s_axes @ jnp.einsum("lij,lj->li", I_c[tree.dof_body], s_axes).T  # X[k, l] = s_kᵀ I^c_{b(l)} s_l
     M = jnp.where(upper, X, jnp.where(upper.T, X.T, 0.0)) + jnp.diag(m.dof_armature.astype(dt)[C.PAPER_FROM_QPOS])
     return mass, M
 
