@@ -24,15 +24,23 @@ diagonal halved)::
 
 (``sym(X) = ½ (X + Xᵀ)``: A's tangent is symmetric; only L's lower triangle is read.)
 tests/test_linalg.py checks values and gradients against JAX's own functions.
+
+``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or on a GPU in
+float32 by one Pallas kernel (``dnd_jax.linalg_pallas``, Gauss–Jordan on a register tile), whose
+reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves with the same kernel.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
-__all__ = ["cho_solve", "cholesky"]
+__all__ = ["SOLVE_KERNELS", "cho_solve", "cholesky", "resolve_solve_kernel", "spd_solve"]
+
+SOLVE_KERNELS = ("auto", "xla", "pallas", "interpret")
 
 
 def _sequential() -> bool:
@@ -131,3 +139,59 @@ def cho_solve(L, B):
     if not _sequential():
         return jax.scipy.linalg.cho_solve((L, True), B)
     return _cho_solve_seq(jnp.tril(L), B)
+
+
+def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
+    """The route of ``spd_solve`` for an (n, n) system with k right-hand sides in ``dtype``:
+    ``"auto"`` → the Pallas kernel on a GPU in float32 when it fits its tile (one launch instead
+    of a cuSOLVER factorisation and two cuBLAS solves, ``dnd_jax.linalg_pallas``), the Cholesky
+    route (``"xla"``) otherwise; ``"pallas"`` asks for the kernel whatever the dtype (it needs a
+    GPU); ``"interpret"`` runs the kernel's program through Pallas's interpreter (tests)."""
+    if kernel not in SOLVE_KERNELS:
+        raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
+    from dnd_jax.linalg_pallas import fits
+
+    if kernel == "auto":
+        gpu32 = jax.default_backend() == "gpu" and jnp.dtype(dtype) == jnp.float32
+        return "pallas" if gpu32 and fits(n, k) else "xla"
+    if kernel != "xla" and not fits(n, k):
+        raise ValueError(f"B: kernel {kernel!r} needs n + k ≤ 128, got n = {n}, k = {k}")
+    return kernel
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _kernel_solve(interpret, M, B):
+    from dnd_jax.linalg_pallas import solve
+
+    return solve(_sym(M), B, interpret=interpret)
+
+
+def _kernel_solve_fwd(interpret, M, B):
+    X = _kernel_solve(interpret, M, B)
+    return X, (M, X)
+
+
+def _kernel_solve_bwd(interpret, res, X_bar):
+    M, X = res
+    B_bar = _kernel_solve(interpret, M, X_bar)  # M symmetric: M⁻ᵀ X̄ = M⁻¹ X̄
+    return -_sym(B_bar @ X.T), B_bar
+
+
+_kernel_solve.defvjp(_kernel_solve_fwd, _kernel_solve_bwd)
+
+
+def spd_solve(M, B, kernel: str = "auto"):
+    """M⁻¹ B for a symmetric positive definite M (n, n) (symmetrised first), B (n,) or (n, k),
+    by the route ``resolve_solve_kernel`` picks (module docstring).  → B's shape"""
+    _check("M", M, (2,))
+    _check("B", B, (1, 2))
+    M, B = jnp.asarray(M), jnp.asarray(B)
+    if M.shape[0] != M.shape[1] or B.shape[0] != M.shape[0]:
+        raise ValueError(f"B: expected {M.shape[0]} rows to match M {M.shape}, got shape {B.shape}")
+    B2 = B[:, None] if B.ndim == 1 else B
+    dtype = jnp.result_type(M, B)
+    route = resolve_solve_kernel(kernel, M.shape[0], B2.shape[1], dtype)
+    if route == "xla":
+        return cho_solve(cholesky(M), B)
+    X = _kernel_solve(route == "interpret", M.astype(dtype), B2.astype(dtype))
+    return X[:, 0] if B.ndim == 1 else X

@@ -7,8 +7,9 @@ One step (camera frame unless marked; DESIGN.md §4):
 2. forces: PD torque with the attentive target (Eq. 7–8; by default evaluated at the next state,
    ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
    inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
-3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` by Cholesky (Eq. 9; the
-   same triangular solves also give the contact QP's M⁻¹ A_qᵀ, ``contact.shares_mass_solve``);
+3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` (Eq. 9; ``linalg.spd_solve``:
+   Cholesky, or one Pallas kernel on a GPU; the same solve also gives the contact QP's
+   M⁻¹ A_qᵀ, ``contact.shares_mass_solve``);
 4. camera orientation ``R_cam ← exp(−[ω_ine dt]) R_cam``;
 5. trajectory forward dynamics ``q̈_trans = R_camᵀ (η + ĥ_grf[0:3] − h_g[0:3]) / m`` (Eq. 10,
    world frame; m = total mass by default, the paper's root mass as an option);
@@ -63,6 +64,9 @@ class RolloutConfig:
     # frames per iteration of the compiled scan (jax.lax.scan's unroll; the motion is the same):
     # 0 = auto, 4 on a GPU (fewer loop trips to the host: benchmarks/NOTES.md), 1 elsewhere
     unroll: int = struct.field(pytree_node=False, default=0)
+    # Eq. 9's solve with M (linalg.spd_solve): "auto" = one Pallas kernel on a GPU in float32
+    # (dnd_jax.linalg_pallas), the Cholesky route otherwise; or "xla", "pallas", "interpret"
+    solve_kernel: str = struct.field(pytree_node=False, default="auto")
 
     @property
     def dt(self) -> float:
@@ -203,17 +207,16 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         inertial = jnp.zeros_like(tau)
     # Camera orientation from ω_ine (the pseudocode's rot_cam + w_ine·dt, exactly).
     R_next = so3_exp(-x["omega_ine"] * dt) @ R_cam
-    M_chol = Minv_AqT = None
+    Minv_AqT = None
     if cfg.mode == "dynamics":
         rhs = tau + h_grf - h_g - h_c + inertial  # Eq. 9
-        M_chol = linalg.cholesky(Qs.M)  # reused by the constrained update
         if cfg.qp and contact.shares_mass_solve(cfg.qp_cfg):
-            # One pass of triangular solves for Eq. 9 and the QP's M⁻¹ A_qᵀ (12 columns).
+            # One solve with M for Eq. 9 and the QP's M⁻¹ A_qᵀ (12 more columns).
             A_q = contact.world_velocity_rows(Qs.jac_site, R_next)[..., :C.NQ].reshape(-1, C.NQ)
-            sol = linalg.cho_solve(M_chol, jnp.concatenate([rhs[:, None], A_q.T], axis=1))
+            sol = linalg.spd_solve(Qs.M, jnp.concatenate([rhs[:, None], A_q.T], axis=1), cfg.solve_kernel)
             qdd, Minv_AqT = sol[:, 0], sol[:, 1:]
         else:
-            qdd = linalg.cho_solve(M_chol, rhs)
+            qdd = linalg.spd_solve(Qs.M, rhs, cfg.solve_kernel)
         if implicit:
             qdd = qdd / s_pd
             tau = tau - Qs.M @ ((s_pd - 1.0) * qdd)  # the PD torque applied: M (e − (s − 1) q̈)
@@ -233,7 +236,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     if cfg.qp:  # Eq. 15; the projection also returns the points' world velocities A x*
         qd_new, qd_trans_new, vel_world, impulse = contact.project(
             Qs.jac_site, sites_world[:, 2], R_next, qd_new, qd_trans_new, b, dt, Qs.M, cfg.qp_cfg,
-            M_chol=M_chol, Minv_AqT=Minv_AqT)
+            Minv_AqT=Minv_AqT)
         f_qp = contact.constraint_force(impulse, jnp.sum(Qs.mass), dt)
     else:
         rows = contact.world_velocity_rows(Qs.jac_site, R_next)  # (nc, 3, nv + 3)
@@ -267,6 +270,8 @@ def rollout(body: Body, inputs: RolloutInputs, init: RolloutState, cfg: RolloutC
         raise ValueError(f"cfg.contact_mode: expected one of {forces.CONTACT_MODES}, got {cfg.contact_mode!r}")
     if not isinstance(cfg.unroll, int) or isinstance(cfg.unroll, bool) or cfg.unroll < 0:
         raise ValueError(f"cfg.unroll: expected an int ≥ 0 (0 = auto), got {cfg.unroll!r}")
+    if cfg.solve_kernel not in linalg.SOLVE_KERNELS:
+        raise ValueError(f"cfg.solve_kernel: expected one of {linalg.SOLVE_KERNELS}, got {cfg.solve_kernel!r}")
     if cfg.contact_mode == "gumbel" and key is None:
         raise ValueError("key: contact_mode 'gumbel' needs a PRNG key, got None")
     _check_inputs(inputs, init)

@@ -131,16 +131,19 @@ def test_torch_peer_equals_the_mujoco_c_peer():
 
 def test_backend_settings_name_their_same_run_baselines():
     """Each speed setting that differs from the plain program gets a batch-1 baseline config
-    with that setting undone (on this CPU: the box QP's XLA path, and auto unroll is 1)."""
+    with that setting undone, and one with all of them undone (on this CPU: Cholesky and the
+    box QP's XLA path, and auto unroll is 1)."""
     settings, variants = timing._backend_settings(timing.BenchConfig().rollout_config())
-    assert settings == {"box_qp_kernel": "xla", "scan_unroll": 1} and variants == {}
-    cfg = timing.BenchConfig().rollout_config().replace(unroll=4)
+    assert settings == {"solve_kernel": "xla", "box_qp_kernel": "xla", "scan_unroll": 1} and variants == {}
+    cfg = timing.BenchConfig().rollout_config().replace(unroll=4, solve_kernel="pallas")
     cfg = cfg.replace(qp_cfg=cfg.qp_cfg.replace(box_kernel="pallas"))
     settings, variants = timing._backend_settings(cfg)
-    assert settings == {"box_qp_kernel": "pallas", "scan_unroll": 4}
-    assert set(variants) == {"xla_qp", "unroll_1", "xla_qp_unroll_1"}
-    assert variants["xla_qp_unroll_1"].unroll == 1 and variants["xla_qp_unroll_1"].qp_cfg.box_kernel == "xla"
-    assert variants["unroll_1"].qp_cfg.box_kernel == "pallas" and variants["xla_qp"].unroll == 4
+    assert settings == {"solve_kernel": "pallas", "box_qp_kernel": "pallas", "scan_unroll": 4}
+    assert set(variants) == {"xla_solve", "xla_qp", "unroll_1", "all_undone"}
+    plain = variants["all_undone"]
+    assert (plain.unroll, plain.solve_kernel, plain.qp_cfg.box_kernel) == (1, "xla", "xla")
+    assert variants["unroll_1"].qp_cfg.box_kernel == "pallas" and variants["unroll_1"].solve_kernel == "pallas"
+    assert variants["xla_qp"].unroll == 4 and variants["xla_solve"].qp_cfg.box_kernel == "pallas"
 
 
 def test_bad_config_raises():

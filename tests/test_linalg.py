@@ -1,7 +1,10 @@
-"""``dnd_jax.linalg`` against JAX's own Cholesky and solves, and the CPU hang it avoids.
+"""``dnd_jax.linalg`` against JAX's own Cholesky and solves, and the CPU hang it avoids; the GPU's
+Pallas solve (``dnd_jax.linalg_pallas``, run by Pallas's interpreter here) against MuJoCo C.
 
 References: ``jnp.linalg.cholesky`` and ``jax.scipy.linalg.cho_solve`` (values) and JAX's
-derivatives of them (gradients), on random SPD systems, float64, batched and unbatched."""
+derivatives of them (gradients), on random SPD systems, float64, batched and unbatched;
+MuJoCo C's own factorisation and solve of the body's mass matrix (``mj_factorM``,
+``mj_solveM``) on random states of random bodies."""
 
 from __future__ import annotations
 
@@ -15,7 +18,9 @@ import numpy as np
 import pytest
 from jax.scipy.linalg import cho_solve as jsl_cho_solve
 
-from dnd_jax import linalg
+from dnd_jax import body as body_lib
+from dnd_jax import constants as C
+from dnd_jax import linalg, linalg_pallas
 
 N, K, BATCH = 7, 3, 5
 
@@ -98,3 +103,120 @@ def test_two_independent_batched_solves_finish():
     for _ in range(3):
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
         assert out.returncode == 0 and "finished" in out.stdout, out.stderr[-2000:]
+
+
+# ---------------------------------------------------------------------------------------------
+# spd_solve and its Pallas kernel
+
+N_STATES, K_RHS = 4, 13  # the rollout's 13 right-hand sides: q̈ and the QP's M⁻¹ A_qᵀ
+
+
+@pytest.fixture(scope="module")
+def mass_systems():
+    """M (S, 75, 75) from MuJoCo C at random states of random bodies, B (S, 75, 13) random, and
+    X = M⁻¹ B by MuJoCo C's own sparse L'DL factorisation (``mj_factorM``, ``mj_solveM``), all
+    in the paper's dof order."""
+    import mujoco
+    from mujoco_reference import paper_dof_index, set_state
+
+    rng = np.random.default_rng(75)
+    Ms, Bs, Xs = [], [], []
+    for _ in range(N_STATES):
+        m = mujoco.MjModel.from_xml_string(body_lib.write_mjcf(rng.uniform(-2.0, 2.0, body_lib.N_BETAS)))
+        d = mujoco.MjData(m)
+        q = np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-np.pi, np.pi, 3), rng.uniform(-1.2, 1.2, 69)])
+        set_state(m, d, q)
+        for stage in (mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_crb, mujoco.mj_factorM):
+            stage(m, d)
+        dof = paper_dof_index(m)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        B = rng.normal(size=(C.NQ, K_RHS))
+        y = np.zeros((K_RHS, m.nv))
+        y[:, dof] = B.T  # MuJoCo's dof order
+        x = np.zeros_like(y)
+        mujoco.mj_solveM(m, d, x, y)
+        Ms.append(full[np.ix_(dof, dof)])
+        Bs.append(B)
+        Xs.append(x[:, dof].T)
+    return np.stack(Ms), np.stack(Bs), np.stack(Xs)
+
+
+def test_pallas_solve_equals_mujoco_c(mass_systems):
+    """The kernel's Gauss–Jordan program on the body's M (condition numbers ≈ 1e3) gives
+    MuJoCo C's M⁻¹ B, one state at a time and batched (one program per state); so does the
+    Cholesky route."""
+    M, B, X = mass_systems
+    one = jax.jit(lambda M, B: linalg.spd_solve(M, B, kernel="interpret"))
+    many = jax.jit(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel="interpret")))
+    chol = jax.jit(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel="xla")))
+    scale = np.abs(X).max(axis=(1, 2), keepdims=True)
+    got_one = np.stack([np.asarray(one(M[i], B[i])) for i in range(N_STATES)])
+    for got in (got_one, np.asarray(many(M, B)), np.asarray(chol(M, B))):
+        np.testing.assert_array_less(np.abs(got - X) / scale, 1e-9)
+    cond = np.linalg.cond(M)
+    assert cond.min() > 1e3  # far from the identity
+    vec = np.asarray(linalg.spd_solve(M[0], B[0, :, 0], kernel="interpret"))
+    np.testing.assert_allclose(vec, X[0, :, 0], rtol=0, atol=1e-9 * np.abs(X[0, :, 0]).max())
+
+
+def test_pallas_solve_float32_error_is_the_choleskys(mass_systems):
+    """In float32 the kernel's error against MuJoCo C (float64) is no larger than that of the
+    float32 Cholesky route (LAPACK here) on the same systems, within a factor of 3."""
+    M, B, X = mass_systems
+    M32, B32 = jnp.asarray(M, jnp.float32), jnp.asarray(B, jnp.float32)
+    err = {}
+    for kernel in ("interpret", "xla"):
+        got = np.asarray(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel=kernel))(M32, B32), np.float64)
+        err[kernel] = np.abs(got - X).max() / np.abs(X).max()
+    assert err["interpret"] < max(3 * err["xla"], 1e-6), err
+
+
+def test_pallas_solve_gradients_match_jax(systems):
+    """∂/∂M and ∂/∂B of a loss through the kernel's solve (its custom VJP solves with the same
+    kernel) = JAX's derivatives of ``jnp.linalg.solve`` on sym(M), to 1e-10; batched too."""
+    A, B, b, _, wx = systems
+    loss = lambda solve: lambda A, B, b: jnp.sum(wx * solve(A, B)) + jnp.sum(jnp.sin(solve(A, b)))  # noqa: E731
+    ours = loss(lambda A, B: linalg.spd_solve(A, B, kernel="interpret"))
+    ref = loss(lambda A, B: jnp.linalg.solve(0.5 * (A + A.T), B))
+    A = A + 0.1 * jnp.asarray(np.random.default_rng(2).normal(size=A.shape))  # not symmetric: sym(A) is solved
+    for batched in (False, True):
+        g = (lambda f: jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1, 2)))) if batched
+             else jax.jit(jax.grad(f, argnums=(0, 1, 2))))
+        args = (A, B, b) if batched else (A[0], B[0], b[0])
+        for got, want in zip(g(ours)(*args), g(ref)(*args)):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * max(1.0, float(np.abs(want).max())))
+
+
+def test_pallas_solve_lowers_to_triton_for_cuda():
+    """The kernel is accepted by Pallas's Triton lowering (cross-lowered for CUDA here, with no
+    GPU), batched too, and its reverse mode lowers to the same kernel."""
+    M = jnp.eye(C.NQ, dtype=jnp.float32) * 2.0
+    B = jnp.ones((C.NQ, K_RHS), jnp.float32)
+    lower = lambda f, *a: jax.jit(f).trace(*a).lower(lowering_platforms=("cuda",)).as_text()  # noqa: E731
+    solve = lambda M, B: linalg.spd_solve(M, B, kernel="pallas")  # noqa: E731
+    assert "triton" in lower(solve, M, B)
+    assert "triton" in lower(jax.vmap(solve), jnp.stack([M] * 3), jnp.stack([B] * 3))
+    assert lower(jax.grad(lambda M, B: jnp.sum(solve(M, B)), argnums=(0, 1)), M, B).count("triton") >= 2
+
+
+def test_auto_solve_kernel_rule(monkeypatch):
+    """"auto" takes the kernel only on a GPU, in float32, when n + k fits its 128 tile; the
+    Cholesky route otherwise (this CPU)."""
+    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "xla"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "pallas"
+    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float64) == "xla"
+    assert linalg.resolve_solve_kernel("auto", C.NQ, 60, jnp.float32) == "xla"
+    assert linalg_pallas.fits(C.NQ, 53) and not linalg_pallas.fits(C.NQ, 54)
+
+
+def test_spd_solve_bad_arguments_raise():
+    with pytest.raises(ValueError, match="kernel: expected one of"):
+        linalg.spd_solve(jnp.eye(3), jnp.ones(3), kernel="cusolver")
+    with pytest.raises(ValueError, match="B: expected 3 rows"):
+        linalg.spd_solve(jnp.eye(3), jnp.ones((4, 2)))
+    with pytest.raises(ValueError, match="n \\+ k ≤ 128"):
+        linalg.spd_solve(jnp.eye(100), jnp.ones((100, 40)), kernel="interpret")
+    with pytest.raises(ValueError, match="M: expected 2 dimensions"):
+        linalg.spd_solve(jnp.ones(3), jnp.ones(3))

@@ -369,22 +369,30 @@ def batched(fn, grad: bool):
 
 
 def _backend_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> tuple[dict, dict]:
-    """What ``cfg``'s "auto" settings resolve to on this backend (the box QP's forward solver,
-    the scan's unroll), and the configs with each of them undone where it differs from the
-    plain one (a same-run baseline for the batch-1 figure)."""
-    from dnd_jax import boxqp
+    """What ``cfg``'s "auto" settings resolve to on this backend (Eq. 9's solve with M, the box
+    QP's forward solver, the scan's unroll), and the configs with each of them undone where it
+    differs from the plain one, and with all of them undone (same-run baselines for the
+    batch-1 figure)."""
+    from dnd_jax import boxqp, contact, linalg
 
+    k = 1 + 3 * C.N_CONTACTS if cfg.qp and contact.shares_mass_solve(cfg.qp_cfg) else 1
+    solve = linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, k, dtype)
     kernel = boxqp.resolve_kernel(cfg.qp_cfg.box_kernel, 3 * C.N_CONTACTS, dtype) if cfg.qp else "none"
     unroll = cfg.scan_unroll()
-    settings = {"box_qp_kernel": kernel, "scan_unroll": unroll}
-    xla = cfg.replace(qp_cfg=cfg.qp_cfg.replace(box_kernel="xla"))
-    variants = {}
+    settings = {"solve_kernel": solve, "box_qp_kernel": kernel, "scan_unroll": unroll}
+    undo = {}
+    if solve != "xla":
+        undo["xla_solve"] = lambda c: c.replace(solve_kernel="xla")
     if kernel not in ("xla", "none"):
-        variants["xla_qp"] = xla
+        undo["xla_qp"] = lambda c: c.replace(qp_cfg=c.qp_cfg.replace(box_kernel="xla"))
     if unroll != 1:
-        variants["unroll_1"] = cfg.replace(unroll=1)
-    if len(variants) == 2:
-        variants["xla_qp_unroll_1"] = xla.replace(unroll=1)
+        undo["unroll_1"] = lambda c: c.replace(unroll=1)
+    variants = {name: f(cfg) for name, f in undo.items()}
+    if len(undo) >= 2:
+        plain = cfg
+        for f in undo.values():
+            plain = f(plain)
+        variants["all_undone"] = plain
     return settings, variants
 
 
