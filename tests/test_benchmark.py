@@ -53,8 +53,10 @@ def test_json_has_every_figure(result):
         assert "median_ms" in model[stage]["batch1"]["fwd"], stage
     assert "skipped" in model["forward_window"] or "median_ms" in model["forward_window"]["batch1"]["fwd"]
     assert "skipped" in model["infer"] or "median_ms" in model["infer"]
+    floor = js["peers"]["mujoco_c_mj_step_floor"]
+    assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
-    assert "rollout, batch 1" in table and "peers" in table
+    assert "rollout, batch 1" in table and "peers" in table and "mj_step" in table
 
 
 @pytest.mark.slow

@@ -562,6 +562,7 @@ def bench_peers(bcfg: BenchConfig, mj_model, window, ours: dict, executables: di
     if "mujoco_c" in wanted:
         run = lambda: peers.mujoco_c_rollout(mj_model, inputs_np, init_np, cfg_free, dynamics=dyn)
         res["mujoco_c"] = same_entry(run, "no_qp")
+        res["mujoco_c_mj_step_floor"] = mj_step_floor(mj_model, bcfg)
     if "mujoco_c_daqp" in wanted:
         proj = peers.QPProjection("daqp")
         run = lambda: peers.mujoco_c_rollout(mj_model, inputs_np, init_np, cfg_qp, proj, dynamics=dyn)
@@ -606,6 +607,31 @@ def bench_peers(bcfg: BenchConfig, mj_model, window, ours: dict, executables: di
                 res["torch_cvxpylayers"] = socp_entry(run, torch=torch.__version__,
                                                       threads=torch.get_num_threads())
     return res
+
+
+def mj_step_floor(mj_model, bcfg: BenchConfig) -> dict:
+    """Not a peer: MuJoCo's own T steps (``mj_step``: its kinematics, mass matrix, factorisation,
+    collision, constraint solver and integrator) from the standing pose, run by one call of
+    ``mujoco.rollout`` — compiled C with no Python between steps. Different physics from ours
+    (MuJoCo's soft contacts, no QP, no networks' forces), so it is timed, not checked: the
+    floor under any rollout that calls MuJoCo C once per step (the scale of the issue's 100×
+    target: C + cvxpylayers / 100)."""
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
+    m = mj_model
+    d = mujoco.MjData(m)
+    with jax.enable_x64(True):
+        d.qpos[:] = _standing_qpos(m)
+    mujoco.mj_forward(m, d)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.zeros((1, mujoco.mj_stateSize(m, spec)))
+    mujoco.mj_getState(m, d, state[0], spec)
+    run = lambda: mj_rollout.rollout(m, d, state, nstep=bcfg.T)  # noqa: E731
+    fig = time_calls(run, repeats=bcfg.peer_repeats, min_repeats=min(bcfg.min_repeats, bcfg.peer_repeats),
+                     budget_s=bcfg.budget_s).to_dict()
+    return {"per_window": fig, "steps": bcfg.T, "timestep_s": float(m.opt.timestep),
+            "what": "mujoco.rollout: T × mj_step in C, one call (not our physics; timed, not checked)"}
 
 
 def _missing(*modules) -> str | None:
@@ -894,6 +920,10 @@ def format_table(res: dict) -> str:
             d = p["difference_to_ours"]
             lines.append(f"  {'':24s} (paper's SOCP vs our QP: max|Δq| = {d['max_abs_q']:.2e}, "
                          f"max|Δq_trans| = {d['max_abs_q_trans']:.2e})")
+    floor = res["peers"].get("mujoco_c_mj_step_floor")
+    if floor:
+        lines.append(f"  {'(MuJoCo mj_step × T in C)':24s} {'':6s} {'':9s} {'':7s} {floor['per_window']['median_ms']:10.3f}"
+                     "   (not our physics: the floor under a per-step C loop)")
     model = res.get("model", {})
     lines += ["", f"networks ({model.get('config', '—')} config)"]
     if "skipped" in model:
