@@ -159,24 +159,8 @@ def _solve(iters, kernel, S, c, l, u):
 
     def step(carry):
         z, y, lower, upper, k, _ = carry
-        d = lower | upper
-        y_f = _face_solve(S, c, l, u, lower, upper, reg)  # (A1)
-        z_f = c + S @ y_f
-        dz = z_f - z
-        over_u, under_l = ~d & (z_f > u), ~d & (z_f < l)
-        # Ratio test; z is feasible, so each ratio is ≥ 0 up to rounding (clipped).
-        ratio = jnp.where(over_u, (u - z) / jnp.where(over_u, dz, 1.0),
-                          jnp.where(under_l, (l - z) / jnp.where(under_l, dz, 1.0), jnp.inf))
-        ratio = jnp.maximum(ratio, 0.0)
-        alpha = jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
-        full = alpha >= 1.0
-        block = ~full & (ratio <= alpha)
-        z = jnp.where(block & under_l, l, jnp.where(block & over_u, u, z + alpha * dz))
-        y = y + alpha * (y_f - y)
-        drop_l, drop_u = full & lower & (y_f < 0) & ~fixed, full & upper & (y_f > 0) & ~fixed
-        lower = (lower & ~drop_l) | (block & under_l)
-        upper = (upper & ~drop_u) | (block & over_u)
-        done = full & ~jnp.any(drop_l | drop_u)  # the face's minimiser with right signs: (K)
+        face = lambda lower, upper: _face_solve(S, c, l, u, lower, upper, reg)  # noqa: E731
+        z, y, lower, upper, done = active_set_step(lambda v: S @ v, face, c, l, u, fixed, z, y, lower, upper)
         return z, y, lower, upper, k + 1, done
 
     def more(carry):
@@ -185,6 +169,33 @@ def _solve(iters, kernel, S, c, l, u):
     start = (z, y, lower, upper, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
     z, y, lower, upper, steps, _ = jax.lax.while_loop(more, step, start)
     return y, z, lower, upper, steps
+
+
+def active_set_step(S_times, face_solve, c, l, u, fixed, z, y, lower, upper):
+    """Steps 1–3 once (module docstring), for the XLA path and the Pallas kernel alike.
+
+    ``S_times(v)`` = S v; ``face_solve(lower, upper)`` = y* of (A1) for that working set; c, l,
+    u, z, y (m,); fixed, lower, upper (m,) bool. Only operations with a Triton rule (no
+    ``jnp.any``, no ``initial=``).  → (z, y, lower, upper, done: () bool, (K) proved)"""
+    d = lower | upper
+    y_f = face_solve(lower, upper)  # (A1)
+    z_f = c + S_times(y_f)
+    dz = z_f - z
+    over_u, under_l = ~d & (z_f > u), ~d & (z_f < l)
+    # Ratio test; z is feasible, so each ratio is ≥ 0 up to rounding (clipped).
+    ratio = jnp.where(over_u, (u - z) / jnp.where(over_u, dz, 1.0),
+                      jnp.where(under_l, (l - z) / jnp.where(under_l, dz, 1.0), jnp.inf))
+    ratio = jnp.maximum(ratio, 0.0)
+    alpha = jnp.minimum(1.0, jnp.min(ratio))
+    full = alpha >= 1.0
+    block = ~full & (ratio <= alpha)
+    z = jnp.where(block & under_l, l, jnp.where(block & over_u, u, z + alpha * dz))
+    y = y + alpha * (y_f - y)
+    drop_l, drop_u = full & lower & (y_f < 0) & ~fixed, full & upper & (y_f > 0) & ~fixed
+    lower = (lower & ~drop_l) | (block & under_l)
+    upper = (upper & ~drop_u) | (block & over_u)
+    dropped = jnp.max(jnp.where(drop_l | drop_u, 1.0, 0.0))
+    return z, y, lower, upper, full & (dropped == 0.0)  # the face's minimiser with right signs: (K)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 1))

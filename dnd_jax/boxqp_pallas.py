@@ -8,7 +8,8 @@ runs inside one program on a (P, P) tile held in registers (P = the next power o
 least 16; rows beyond m are padded so that they stay free at zero and change nothing):
 one kernel launch per problem, and under ``vmap`` one program per problem of the batch.
 
-Same algorithm, same iterates as ``boxqp._solve`` up to rounding; only the linear solve differs.
+Same algorithm, same iterates as ``boxqp._solve`` up to rounding — both run
+``boxqp.active_set_step`` — only the linear solve differs.
 The face systems ``(K + δ diag(d)) s = r`` are solved with the matrix's inverse formed by the
 sweep operator (Goodnight 1979: pivoting on every diagonal entry of a symmetric positive
 definite matrix in turn maps A to −A⁻¹, each pivot a rank-one update of the whole tile — no
@@ -30,6 +31,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
+
+from dnd_jax import boxqp
 
 MIN_TILE = 16  # Triton tiles: powers of two; 16 keeps a 12-row contact problem in one warp's registers
 MAX_TILE = 64  # larger problems take the XLA path (a 64 × 64 tile is already 4096 registers' worth)
@@ -90,32 +93,19 @@ def _kernel(iters, rel, S_ref, c_ref, l_ref, u_ref, y_ref, z_ref, flags_ref):
     z = jnp.where(c < l, l, jnp.where(c > u, u, c))
     y = _refined_solve(S, one, reg, z - c, rows, cols, idx)  # S⁻¹ (z − c)
 
-    def step(carry):
-        z, y, lower, upper, k, _ = carry
-        on_l, on_u = lower > 0, upper > 0
+    def face(on_l, on_u):  # (A1) by the sweep operator on K(d)
         d = on_l | on_u
         K = jnp.where(d[:, None] & d[None, :], S, 0.0) + jnp.where((rows == cols) & ~d[:, None], 1.0, 0.0)
         b = jnp.where(on_l, l, u)
-        y_f = jnp.where(d, _refined_solve(K, jnp.where(d, one, zero), reg, jnp.where(d, b - c, 0.0),
-                                          rows, cols, idx), 0.0)  # (A1)
-        z_f = c + _matvec(S, y_f)
-        dz = z_f - z
-        over_u, under_l = ~d & (z_f > u), ~d & (z_f < l)
-        ratio = jnp.where(over_u, (u - z) / jnp.where(over_u, dz, 1.0),
-                          jnp.where(under_l, (l - z) / jnp.where(under_l, dz, 1.0), jnp.inf))
-        ratio = jnp.maximum(ratio, 0.0)
-        alpha = jnp.minimum(1.0, jnp.min(ratio))
-        full = alpha >= 1.0
-        block = ~full & (ratio <= alpha)
-        z = jnp.where(block & under_l, l, jnp.where(block & over_u, u, z + alpha * dz))
-        y = y + alpha * (y_f - y)
-        drop_l = full & on_l & (y_f < 0) & ~fixed
-        drop_u = full & on_u & (y_f > 0) & ~fixed
-        lower = jnp.where((on_l & ~drop_l) | (block & under_l), one, zero)
-        upper = jnp.where((on_u & ~drop_u) | (block & over_u), one, zero)
-        dropped = jnp.max(jnp.where(drop_l | drop_u, one, zero))
-        done = jnp.where(full & (dropped == 0), jnp.int32(1), jnp.int32(0))  # (K) proved
-        return z, y, lower, upper, k + 1, done
+        return jnp.where(d, _refined_solve(K, jnp.where(d, one, zero), reg, jnp.where(d, b - c, 0.0),
+                                           rows, cols, idx), 0.0)
+
+    def step(carry):  # the masks travel as 0/1 floats in the loop's carry
+        z, y, lower, upper, k, _ = carry
+        z, y, on_l, on_u, done = boxqp.active_set_step(lambda v: _matvec(S, v), face, c, l, u, fixed,
+                                                       z, y, lower > 0, upper > 0)
+        return (z, y, jnp.where(on_l, one, zero), jnp.where(on_u, one, zero), k + 1,
+                jnp.where(done, jnp.int32(1), jnp.int32(0)))
 
     def more(carry):
         return (carry[4] < iters) & (carry[5] == 0)
