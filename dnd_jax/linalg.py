@@ -159,11 +159,38 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     return kernel
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _kernel_solve(interpret, M, B):
+# Under vmap over more systems than this, spd_solve's kernel route hands the batch to the
+# library route instead (one batched cuSOLVER factorisation and solve); None: never.
+KERNEL_MAX_BATCH: int | None = None
+
+
+def _kernel_call(interpret, M, B):
     from dnd_jax.linalg_pallas import solve
 
     return solve(_sym(M), B, interpret=interpret)
+
+
+@functools.lru_cache(maxsize=2)
+def _kernel_primal(interpret: bool):
+    """The kernel's solve, with a batching rule that picks the route by the batch's size."""
+
+    @jax.custom_batching.custom_vmap
+    def primal(M, B):
+        return _kernel_call(interpret, M, B)
+
+    @primal.def_vmap
+    def _rule(axis_size, in_batched, M, B):
+        M, B = (x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip((M, B), in_batched))
+        if KERNEL_MAX_BATCH is not None and axis_size > KERNEL_MAX_BATCH:
+            return jax.vmap(lambda M, B: cho_solve(cholesky(M), B))(M, B), True
+        return jax.vmap(functools.partial(_kernel_call, interpret))(M, B), True
+
+    return primal
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _kernel_solve(interpret, M, B):
+    return _kernel_primal(interpret)(M, B)
 
 
 def _kernel_solve_fwd(interpret, M, B):

@@ -211,6 +211,21 @@ def test_auto_solve_kernel_rule(monkeypatch):
     assert linalg_pallas.fits(C.NQ, 53) and not linalg_pallas.fits(C.NQ, 54)
 
 
+def test_large_batches_take_the_library_route(systems, monkeypatch):
+    """Under ``vmap`` over more than ``KERNEL_MAX_BATCH`` systems the kernel route hands the batch
+    to the Cholesky route (no Pallas call left in the program): the same values and gradients."""
+    A, B, _, _, wx = systems
+    solve = lambda A, B: linalg.spd_solve(A, B, kernel="interpret")  # noqa: E731
+    loss = lambda A, B: jnp.sum(wx * jax.vmap(solve)(A, B))  # noqa: E731
+    want, want_grad = jax.vmap(solve)(A, B), jax.grad(loss, argnums=(0, 1))(A, B)
+    monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", BATCH - 1)
+    assert "pallas_call" not in str(jax.make_jaxpr(jax.vmap(solve))(A, B))
+    assert "pallas_call" in str(jax.make_jaxpr(jax.vmap(solve))(A[:BATCH - 1], B[:BATCH - 1]))
+    np.testing.assert_allclose(jax.vmap(solve)(A, B), want, rtol=0, atol=1e-12)
+    for got, w in zip(jax.grad(loss, argnums=(0, 1))(A, B), want_grad):
+        np.testing.assert_allclose(got, w, rtol=0, atol=1e-10 * max(1.0, float(np.abs(w).max())))
+
+
 def test_spd_solve_bad_arguments_raise():
     with pytest.raises(ValueError, match="kernel: expected one of"):
         linalg.spd_solve(jnp.eye(3), jnp.ones(3), kernel="cusolver")
