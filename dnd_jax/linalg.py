@@ -213,7 +213,9 @@ def spd_solve(M, B, kernel: str = "auto"):
     _check("M", M, (2,))
     _check("B", B, (1, 2))
     M, B = jnp.asarray(M), jnp.asarray(B)
-    if M.shape[0] != M.shape[1] or B.shape[0] != M.shape[0]:
+    if M.shape[0] != M.shape[1]:
+        raise ValueError(f"M: expected a square matrix, got shape {M.shape}")
+    if B.shape[0] != M.shape[0]:
         raise ValueError(f"B: expected {M.shape[0]} rows to match M {M.shape}, got shape {B.shape}")
     B2 = B[:, None] if B.ndim == 1 else B
     dtype = jnp.result_type(M, B)

@@ -233,5 +233,7 @@ def test_spd_solve_bad_arguments_raise():
         linalg.spd_solve(jnp.eye(3), jnp.ones((4, 2)))
     with pytest.raises(ValueError, match="n \\+ k ≤ 128"):
         linalg.spd_solve(jnp.eye(100), jnp.ones((100, 40)), kernel="interpret")
+    with pytest.raises(ValueError, match="M: expected a square matrix"):
+        linalg.spd_solve(jnp.ones((3, 4)), jnp.ones(3))
     with pytest.raises(ValueError, match="M: expected 2 dimensions"):
         linalg.spd_solve(jnp.ones(3), jnp.ones(3))
