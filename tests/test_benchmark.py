@@ -53,6 +53,9 @@ def test_json_has_every_figure(result):
         assert "median_ms" in model[stage]["batch1"]["fwd"], stage
     assert "skipped" in model["forward_window"] or "median_ms" in model["forward_window"]["batch1"]["fwd"]
     assert "skipped" in model["infer"] or "median_ms" in model["infer"]
+    if "median_ms" in model["infer"]:
+        lv = model["infer"]["long_video"]
+        assert lv["video"][0] == lv["windows"] * 4 and lv["per_window_ms"] == pytest.approx(lv["median_ms"] / lv["windows"])
     floor = js["peers"]["mujoco_c_mj_step_floor"]
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)

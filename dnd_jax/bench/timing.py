@@ -717,11 +717,14 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
     return {"batch1": {"fwd": fwd1, "fwd_bwd": bwd1}, "batched": {"fwd": rows}}
 
 
+INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
+
+
 def _bench_full_model(bcfg: BenchConfig) -> tuple[dict, dict]:
     """``dnd_jax.model.forward_window`` (crops → backbone → nets → rollout, the first window's
     state estimate included) at batch 1 and batched, fwd and (``model_grad``) fwd+bwd in its
-    training mode, and ``dnd_jax.infer`` end to end on a one-window video (host work — crops,
-    padding, transfers — included). Guarded: each is skipped, with its reason, if the model is
+    training mode, and ``dnd_jax.infer`` end to end on a one-window video and on an
+    ``INFER_LONG_WINDOWS``-window one (host work — crops, padding, transfers — included). Guarded: each is skipped, with its reason, if the model is
     not there."""
     try:
         from dnd_jax import model as M
@@ -773,6 +776,14 @@ def _bench_full_model(bcfg: BenchConfig) -> tuple[dict, dict]:
         tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
                         warmup=bcfg.warmup)
         inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s, **tm.to_dict()}
+        # A longer clip: its windows are chained (each starts from the last one's state) but
+        # dispatched without waiting, so the host's work per window overlaps the device's.
+        long_video = np.concatenate([video] * INFER_LONG_WINDOWS, axis=0)
+        run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(long_video, p32, config=mcfg)))
+        tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
+                        warmup=bcfg.warmup)
+        inf["long_video"] = {"video": list(long_video.shape), "windows": INFER_LONG_WINDOWS, **tm.to_dict(),
+                             "per_window_ms": tm.to_dict()["median_ms"] / INFER_LONG_WINDOWS}
     return fw, inf
 
 
@@ -954,6 +965,10 @@ def format_table(res: dict) -> str:
         elif "median_ms" in inf:
             lines.append(f"  {'infer':12s} {inf['median_ms']:9.3f} ms per {inf['video'][0]}-frame video "
                          f"{inf['video'][1]}×{inf['video'][2]} (first call {inf['first_call_s']:.1f} s)")
+            lv = inf.get("long_video")
+            if lv:
+                lines.append(f"  {'':12s} {lv['per_window_ms']:9.3f} ms per window of a {lv['video'][0]}-frame video "
+                             f"({lv['median_ms']:.1f} ms for its {lv['windows']} windows)")
     return "\n".join(lines)
 
 
