@@ -25,9 +25,10 @@ diagonal halved)::
 (``sym(X) = ½ (X + Xᵀ)``: A's tangent is symmetric; only L's lower triangle is read.)
 tests/test_linalg.py checks values and gradients against JAX's own functions.
 
-``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or on a GPU in
-float32 by one Pallas kernel (``dnd_jax.linalg_pallas``, Gauss–Jordan on a register tile), whose
-reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves with the same kernel.
+``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or (``kernel=
+"pallas"``, on a GPU) by one Pallas kernel (``dnd_jax.linalg_pallas``, Gauss–Jordan on a
+register tile), whose reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves
+with the same kernel.
 """
 
 from __future__ import annotations
@@ -141,19 +142,26 @@ def cho_solve(L, B):
     return _cho_solve_seq(jnp.tril(L), B)
 
 
+# Whether "auto" picks the Pallas kernel on a GPU (float32, when it fits). Off until the kernel
+# has been compiled and timed on a GPU: written and checked in Pallas's interpreter and in the
+# Triton lowering only (benchmarks/NOTES.md); ``kernel="pallas"`` asks for it.
+AUTO_KERNEL_ON_GPU = False
+
+
 def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     """The route of ``spd_solve`` for an (n, n) system with k right-hand sides in ``dtype``:
-    ``"auto"`` → the Pallas kernel on a GPU in float32 when it fits its tile (one launch instead
-    of a cuSOLVER factorisation and two cuBLAS solves, ``dnd_jax.linalg_pallas``), the Cholesky
-    route (``"xla"``) otherwise; ``"pallas"`` asks for the kernel whatever the dtype (it needs a
-    GPU); ``"interpret"`` runs the kernel's program through Pallas's interpreter (tests)."""
+    ``"auto"`` → the Cholesky route (``"xla"``), or with ``AUTO_KERNEL_ON_GPU`` the Pallas kernel
+    on a GPU in float32 when it fits its tile (one launch instead of a cuSOLVER factorisation
+    and two cuBLAS solves, ``dnd_jax.linalg_pallas``); ``"pallas"`` asks for the kernel whatever
+    the dtype (it needs a GPU); ``"interpret"`` runs the kernel's program through Pallas's
+    interpreter (tests)."""
     if kernel not in SOLVE_KERNELS:
         raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
     from dnd_jax.linalg_pallas import fits
 
     if kernel == "auto":
         gpu32 = jax.default_backend() == "gpu" and jnp.dtype(dtype) == jnp.float32
-        return "pallas" if gpu32 and fits(n, k) else "xla"
+        return "pallas" if AUTO_KERNEL_ON_GPU and gpu32 and fits(n, k) else "xla"
     if kernel != "xla" and not fits(n, k):
         raise ValueError(f"B: kernel {kernel!r} needs n + k ≤ 128, got n = {n}, k = {k}")
     return kernel

@@ -8,8 +8,8 @@ One step (camera frame unless marked; DESIGN.md §4):
    ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
    inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
 3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` (Eq. 9; ``linalg.spd_solve``:
-   Cholesky, or one Pallas kernel on a GPU; the same solve also gives the contact QP's
-   M⁻¹ A_qᵀ, ``contact.shares_mass_solve``);
+   Cholesky, or one Pallas kernel on a GPU with ``solve_kernel="pallas"``; the same solve also
+   gives the contact QP's M⁻¹ A_qᵀ, ``contact.shares_mass_solve``);
 4. camera orientation ``R_cam ← exp(−[ω_ine dt]) R_cam``;
 5. trajectory forward dynamics ``q̈_trans = R_camᵀ (η + ĥ_grf[0:3] − h_g[0:3]) / m`` (Eq. 10,
    world frame; m = total mass by default, the paper's root mass as an option);
@@ -64,8 +64,9 @@ class RolloutConfig:
     # frames per iteration of the compiled scan (jax.lax.scan's unroll; the motion is the same):
     # 0 = auto, 4 on a GPU (fewer loop trips to the host: benchmarks/NOTES.md), 1 elsewhere
     unroll: int = struct.field(pytree_node=False, default=0)
-    # Eq. 9's solve with M (linalg.spd_solve): "auto" = one Pallas kernel on a GPU in float32
-    # (dnd_jax.linalg_pallas), the Cholesky route otherwise; or "xla", "pallas", "interpret"
+    # Eq. 9's solve with M (linalg.spd_solve): "auto" = the Cholesky route ("xla"; the Pallas
+    # kernel only where linalg.AUTO_KERNEL_ON_GPU), or "xla", "pallas" (dnd_jax.linalg_pallas,
+    # one kernel on a GPU), "interpret"
     solve_kernel: str = struct.field(pytree_node=False, default="auto")
 
     @property

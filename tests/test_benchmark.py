@@ -11,6 +11,7 @@ the persistent compilation cache warm). The NumPy/cvxpy tests below are fast.
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -149,6 +150,21 @@ def test_backend_settings_name_their_same_run_baselines():
     assert (plain.unroll, plain.solve_kernel, plain.qp_cfg.box_kernel) == (1, "xla", "xla")
     assert variants["unroll_1"].qp_cfg.box_kernel == "pallas" and variants["unroll_1"].solve_kernel == "pallas"
     assert variants["xla_qp"].unroll == 4 and variants["xla_solve"].qp_cfg.box_kernel == "pallas"
+
+
+def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
+    """A kernel that "auto" leaves off (Eq. 9's Pallas solve while AUTO_KERNEL_ON_GPU is off) is
+    timed beside the default on a GPU; never on this CPU, and not once "auto" picks it."""
+    from dnd_jax import linalg
+
+    cfg = timing.BenchConfig().rollout_config()
+    assert timing._opt_in_settings(cfg) == {}
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", False)
+    assert timing._opt_in_settings(cfg)["pallas_solve"].solve_kernel == "pallas"
+    assert timing._opt_in_settings(cfg, jnp.float64) == {}
+    monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", True)
+    assert timing._opt_in_settings(cfg) == {}
 
 
 def test_bad_config_raises():

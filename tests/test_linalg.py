@@ -201,10 +201,12 @@ def test_pallas_solve_lowers_to_triton_for_cuda():
 
 
 def test_auto_solve_kernel_rule(monkeypatch):
-    """"auto" takes the kernel only on a GPU, in float32, when n + k fits its 128 tile; the
-    Cholesky route otherwise (this CPU)."""
+    """"auto" is the Cholesky route until the kernel is switched on for GPUs; then it takes the
+    kernel only on a GPU, in float32, when n + k fits its 128 tile (never on this CPU)."""
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "xla"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == ("pallas" if linalg.AUTO_KERNEL_ON_GPU else "xla")
+    monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", True)
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "pallas"
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float64) == "xla"
     assert linalg.resolve_solve_kernel("auto", C.NQ, 60, jnp.float32) == "xla"

@@ -396,6 +396,20 @@ def _backend_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> tuple[dict, di
     return settings, variants
 
 
+def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
+    """On a GPU, the configs with each kernel that ``cfg``'s "auto" leaves off turned on (Eq. 9's
+    Pallas solve while ``linalg.AUTO_KERNEL_ON_GPU`` is off): timed at batch 1 beside the
+    default in the same run."""
+    from dnd_jax import linalg
+
+    if jax.default_backend() != "gpu" or jnp.dtype(dtype) != jnp.float32:
+        return {}
+    out = {}
+    if linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype) == "xla" and cfg.solve_kernel == "auto":
+        out["pallas_solve"] = cfg.replace(solve_kernel="pallas")
+    return out
+
+
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
                   ) -> tuple[dict, dict]:
     """Our rollout at ``bcfg.dtype``: batch-1 latency and the batched sweep, forward first
@@ -422,6 +436,10 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
         if variants:  # the same program without this backend's speed settings, in the same run
             out["batch1_without"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
                                      for name, c in variants.items()}
+        opt_in = _opt_in_settings(cfg, dtype)
+        if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
+            out["batch1_opt_in"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
+                                    for name, c in opt_in.items()}
         cache: dict[int, tuple] = {}
 
         def args(b):
@@ -896,6 +914,8 @@ def format_table(res: dict) -> str:
         lines.append(f"  {'fwd, no QP':32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
     for name, f in ro.get("batch1_without", {}).items():
         lines.append(f"  {'fwd, ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
+    for name, f in ro.get("batch1_opt_in", {}).items():
+        lines.append(f"  {'fwd, with ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
     if "settings" in ro:
         lines.append(f"  (settings: {ro['settings']})")
     for name, f in ro.get("step_parts", {}).items():
