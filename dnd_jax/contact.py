@@ -59,6 +59,7 @@ from flax import struct
 
 from dnd_jax import linalg
 from dnd_jax.boxqp import DEFAULT_ITERS, solve_box_qp
+from dnd_jax.precision import physics
 from dnd_jax.qp import solve_qp
 
 ROOT_TRANS_COLS = slice(0, 3)
@@ -138,6 +139,7 @@ def _bounds(height, b, dt, cfg: ContactQPConfig):
     return lo, hi
 
 
+@physics
 def build_qp(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
              cfg: ContactQPConfig = ContactQPConfig()):
     """The QP (Q, c, A, l, u) of the constrained update for one step (module docstring).
@@ -190,6 +192,7 @@ class Projection(NamedTuple):
     impulse: jax.Array    # (nc, 3)  y_j: the multipliers, W (x* − x') = Σ_j A_jᵀ y_j (world axes, m/s)
 
 
+@physics
 def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
             cfg: ContactQPConfig = ContactQPConfig(), M_chol=None, Minv_AqT=None) -> Projection:
     """Main paper Eq. 15 as a QP: (q̇', q̇'_trans) → (q̇*, q̇*_trans, A x*).

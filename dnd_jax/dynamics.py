@@ -62,6 +62,7 @@ from dnd_jax import constants as C
 from dnd_jax import kinematic_tree as kt
 from dnd_jax.body import Body, paper_to_qpos
 from dnd_jax.mjx_backend import mjx
+from dnd_jax.precision import physics
 from dnd_jax.rotations import skew
 
 
@@ -164,6 +165,7 @@ def point_jacobians(m, d, points, body_ids):
     return jacp, jacr
 
 
+@physics
 def quantities_mjx(body: Body, q, qd, gravity=None) -> Quantities:
     """``quantities`` through MJX's passes (module docstring: the reference).  q, qd: (75,);
     gravity: (3,) or None.
@@ -212,6 +214,7 @@ def _world_inertia(m, d, bid):
     return jnp.einsum("bij,bj,bkj->bik", R, m.body_inertia[bid], R)
 
 
+@physics
 def quantities(body: Body, q, qd, gravity=None) -> Quantities:
     """Every dynamics quantity at (q, q̇): the tree's kinematics, then M (Eq. 1) and the bias by
     Newton–Euler (module docstring).  q, qd: (75,); gravity: (3,) or None.
@@ -273,6 +276,7 @@ def _mass_matrix(body: Body, pos: kt.Positions):
     return mass, M
 
 
+@physics
 def mass_matrix(body: Body, q):
     """Mass matrix M(q), paper layout (supplement Eq. 1).  (75,) → (75, 75)."""
     check_state("q", q)
@@ -284,18 +288,21 @@ def bias_force(body: Body, q, qd, gravity=None):
     return quantities(body, q, qd, gravity=gravity).bias
 
 
+@physics
 def site_jacobians(body: Body, q):
     """Linear Jacobians of L_toe, R_toe, L_heel, R_heel.  (75,) → (4, 3, 75)."""
     check_state("q", q)
     return kt.positions(body, q).jac_site
 
 
+@physics
 def site_positions(body: Body, q):
     """Contact site positions.  (75,) → (4, 3)."""
     check_state("q", q)
     return kt.positions(body, q).site_pos
 
 
+@physics
 def com_jacobians(body: Body, q):
     """Linear and angular Jacobians of every SMPL body's COM.  (75,) → 2 × (24, 3, 75)."""
     check_state("q", q)
@@ -303,18 +310,21 @@ def com_jacobians(body: Body, q):
     return pos.jac_com, pos.jacr_com
 
 
+@physics
 def body_coms(body: Body, q):
     """COM position and mass of each SMPL body.  (75,) → (24, 3), (24,)."""
     check_state("q", q)
     return kt.positions(body, q).com, body.model.body_mass[np.asarray(body.body_id, np.int32)]
 
 
+@physics
 def joint_positions(body: Body, q):
     """3D joint positions (body origins), SMPL order.  (75,) → (24, 3)."""
     check_state("q", q)
     return kt.frames(body, q).pos
 
 
+@physics
 def joint_frames(body: Body, q):
     """Joint positions (24, 3) and orientations (24, 3, 3) in q's frame."""
     check_state("q", q)

@@ -37,6 +37,7 @@ from flax import struct
 from dnd_jax import constants as C
 from dnd_jax import contact, dynamics, forces, linalg
 from dnd_jax.body import Body
+from dnd_jax.precision import physics
 from dnd_jax.rotations import so3_exp
 
 MODES = ("dynamics", "acc", "vel")
@@ -255,6 +256,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     return new, rec
 
 
+@physics
 def rollout(body: Body, inputs: RolloutInputs, init: RolloutState, cfg: RolloutConfig = RolloutConfig(),
             key=None):
     """Roll one window of T frames forward (module docstring).

@@ -64,6 +64,18 @@ def test_json_has_every_figure(result):
 
 
 @pytest.mark.slow
+def test_table_warns_when_the_timed_motion_is_not_finite(result):
+    """A run whose timed program moved the body to NaN says so above its figures."""
+    import copy
+
+    res, _ = result
+    assert "WARNING" not in timing.format_table(res)
+    bad = copy.deepcopy(res)
+    bad["peers"]["reference"]["timed_motion_finite"] = False
+    assert "WARNING: the timed float64 rollout's motion is not finite" in timing.format_table(bad)
+
+
+@pytest.mark.slow
 def test_every_peer_matches_its_reference(result):
     _, js = result
     ran = {k: v for k, v in js["peers"].items() if k in timing.PEER_NAMES}

@@ -555,6 +555,10 @@ def bench_peers(bcfg: BenchConfig, mj_model, window, ours: dict, executables: di
             fn = (executables or {}).get("qp") or jax.jit(rollout_fn(cfg_qp))  # the timed executable
             o = fn(B.load(dtype=dt32), to_device(inputs_np, dt32), to_device(init_np, dt32))[1]
             res["reference"][f"{bcfg.dtype}_vs_{bcfg.check_dtype}"] = _diff(o.q, o.q_trans, *ref["qp"])
+            # A program whose motion is not finite is not the rollout being timed (a NaN QP stops
+            # at once): the table says so above every figure.
+            res["reference"]["timed_motion_finite"] = bool(np.all(np.isfinite(np.asarray(o.q)))
+                                                           and np.all(np.isfinite(np.asarray(o.q_trans))))
 
     dyn = peers.CDynamics(mj_model)
     ours_t = {"qp": ours["batch1"]["fwd"]["median_ms"],
@@ -903,6 +907,9 @@ def format_table(res: dict) -> str:
     lines = [f"dnd_jax benchmark — {env['device']} ({env['host_cpu_count']} host CPUs), jax {env['jax']}, "
              f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {ro['dtype']}, T = {ro['T']}, {env['date']}",
              "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s}"]
+    if res.get("peers", {}).get("reference", {}).get("timed_motion_finite") is False:
+        lines[1:1] = ["", f"WARNING: the timed {ro['dtype']} rollout's motion is not finite (NaN or inf): "
+                      "these figures are not of a working program"]
     for key, label in (("fwd", "fwd (dynamics + QP)"), ("fwd_bwd", "fwd+bwd")):
         f = ro["batch1"][key]
         if "skipped" in f:
