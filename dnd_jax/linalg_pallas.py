@@ -12,16 +12,20 @@ rows n..P−1 zero) is reduced by Gauss–Jordan elimination without pivoting,
 after which the first n columns are I and the next k are M⁻¹ B. Each pivot is a rank-one update
 of the whole tile; row k and column k are taken by masked sums, so no row or column is
 addressed by a dynamic index (which Triton cannot do). The pivots are those of Gaussian
-elimination, M's Schur complements, all positive for a symmetric positive definite M, and
-elimination without pivoting is backward stable on such matrices (Higham 2002, Thm 10.5) —
-the property the Cholesky factorisation it replaces has; the backward error of the extra
-back-substitution sweeps of Gauss–Jordan is bounded the same way for SPD matrices (Higham,
-§14.4). No refinement step: the library route has none either.
+elimination, M's Schur complements, all positive for a symmetric positive definite M, so no
+pivoting is needed. No refinement step: the library route has none either. Accuracy, measured:
+float32 error against float64 within 3× of the float32 Cholesky route's on MuJoCo's M
+(``tests/test_linalg.py``); 1.8e-6 relative on the H100.
 
 Under ``vmap`` the kernel runs one program per state of the batch. Reverse mode by
 ``linalg.spd_solve``'s custom VJP, whose cotangent solve is this same kernel.
 ``tests/test_linalg.py`` checks it (``interpret=True`` on the CPU, where CI runs) against
-``numpy.linalg.solve`` and MuJoCo C's M, and that it lowers to Triton for CUDA.
+MuJoCo C's ``mj_solveM`` on the body's M, and that it lowers to Triton for CUDA.
+
+Measured on an H100 (2026-12-14, benchmarks/NOTES.md): ≈ 80 µs per solve at batch 1 — each
+pivot waits on two block-wide reductions, ≈ 1 µs — about the library route's ≈ 87 µs, and 2×
+slower than it batched. So it is opt-in (``kernel="pallas"``; ``linalg.AUTO_KERNEL_ON_GPU``)
+until a version with fewer synchronisations per pivot beats the library.
 """
 
 from __future__ import annotations

@@ -641,7 +641,7 @@ def mj_step_floor(mj_model, bcfg: BenchConfig) -> dict:
     import mujoco
     from mujoco import rollout as mj_rollout
 
-    m = mj_model
+    m = mj_model  # read only: mujoco.rollout steps its own copies of the data
     d = mujoco.MjData(m)
     with jax.enable_x64(True):
         d.qpos[:] = _standing_qpos(m)
@@ -746,8 +746,8 @@ def _bench_full_model(bcfg: BenchConfig) -> tuple[dict, dict]:
     """``dnd_jax.model.forward_window`` (crops → backbone → nets → rollout, the first window's
     state estimate included) at batch 1 and batched, fwd and (``model_grad``) fwd+bwd in its
     training mode, and ``dnd_jax.infer`` end to end on a one-window video and on an
-    ``INFER_LONG_WINDOWS``-window one (host work — crops, padding, transfers — included). Guarded: each is skipped, with its reason, if the model is
-    not there."""
+    ``INFER_LONG_WINDOWS``-window one (host work — crops, padding, transfers — included).
+    Guarded: each is skipped, with its reason, if the model is not there."""
     try:
         from dnd_jax import model as M
         from dnd_jax.infer import infer as infer_fn
