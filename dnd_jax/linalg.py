@@ -168,8 +168,11 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
 
 
 # Under vmap over more systems than this, spd_solve's kernel route hands the batch to the
-# library route instead (one batched cuSOLVER factorisation and solve); None: never.
-KERNEL_MAX_BATCH: int | None = None
+# library route instead (one batched cuSOLVER factorisation and solve); None: never. H100,
+# 2026-12-14 (benchmarks/NOTES.md): the kernel took 0.28 ms for 64 systems against the
+# library's 0.47, and 1.00 ms for 1 024 against 0.64 (the library's on a TF32-made M, so
+# perhaps low): the switch lies between.
+KERNEL_MAX_BATCH: int | None = 256
 
 
 def _kernel_call(interpret, M, B):
