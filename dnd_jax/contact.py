@@ -42,8 +42,8 @@ exactly the 12-variable box QP of ``dnd_jax.boxqp`` (its docstring derives it):
     x* = x' + W⁻¹ Aᵀ y,    A x* = c + S y: the contact points' world velocities.
 
 With the mass metric W⁻¹ Aᵀ = [m_tot M⁻¹ A_qᵀ; A_tᵀ] (A_q, A_t: the q̇ and q̇_trans columns)
-costs two triangular solves with the Cholesky factor of M, which the rollout already has from
-Eq. 9 (``M_chol``). S is only positive semidefinite if two rows coincide (two sites on one
+costs one solve with M, which the rollout does together with Eq. 9's (``Minv_AqT``,
+``shares_mass_solve``). S is only positive semidefinite if two rows coincide (two sites on one
 spot); ``dnd_jax.boxqp`` factorises with a tiny regulariser and refines against S itself.
 ``solver = "admm"`` solves the full 78-variable QP with ``dnd_jax.qp`` instead (Ruiz + ADMM +
 polish): the same solution, kept for comparison.
@@ -164,7 +164,7 @@ def shares_mass_solve(cfg: ContactQPConfig) -> bool:
     return cfg.solver == "box" and cfg.weight == "mass" and cfg.w_identity == 0.0
 
 
-def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig, Minv_AqT=None):
+def _metric_inv_rows(A, M, nv, cfg: ContactQPConfig, Minv_AqT=None):
     """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by the Cholesky factor of W_q, the
     q̇_trans block (a multiple of I₃) by a division (module docstring)."""
     A_q, A_t = A[:, :nv], A[:, nv:]  # (m, nv), (m, 3)
@@ -172,10 +172,9 @@ def _metric_inv_rows(A, M, M_chol, nv, cfg: ContactQPConfig, Minv_AqT=None):
     if m_tot is None:
         return A.T
     if cfg.w_identity == 0.0:
-        # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's factor (or solve) when given.
+        # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's solve when given.
         if Minv_AqT is None:
-            L = linalg.cholesky(M) if M_chol is None else M_chol
-            Minv_AqT = linalg.cho_solve(L, A_q.T)
+            Minv_AqT = linalg.spd_solve(M, A_q.T)
         top = m_tot * Minv_AqT
     else:
         W_q = M / m_tot + cfg.w_identity * jnp.eye(nv, dtype=M.dtype)
@@ -194,14 +193,13 @@ class Projection(NamedTuple):
 
 @physics
 def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
-            cfg: ContactQPConfig = ContactQPConfig(), M_chol=None, Minv_AqT=None) -> Projection:
+            cfg: ContactQPConfig = ContactQPConfig(), Minv_AqT=None) -> Projection:
     """Main paper Eq. 15 as a QP: (q̇', q̇'_trans) → (q̇*, q̇*_trans, A x*).
 
-    Shapes as ``build_qp``; ``M_chol`` (nv, nv), optional: the lower Cholesky factor of M
-    (only its lower triangle is read) to spare a second factorisation ("box" solver, mass
-    metric with ``w_identity = 0``); ``Minv_AqT`` (nv, m), optional, for the same case:
-    M⁻¹ A_qᵀ itself, A_q the q̇ columns of ``world_velocity_rows(jac_site, R_cam)`` (rows
-    j·3 + axis), which spares the two triangular solves too. Returns a ``Projection``."""
+    Shapes as ``build_qp``; ``Minv_AqT`` (nv, m), optional, where ``shares_mass_solve(cfg)``:
+    M⁻¹ A_qᵀ, A_q the q̇ columns of ``world_velocity_rows(jac_site, R_cam)`` (rows j·3 + axis),
+    from a solve the caller does anyway (the rollout's Eq. 9), sparing one here. Returns a
+    ``Projection``."""
     if cfg.solver not in SOLVERS:
         raise ValueError(f"cfg.solver: expected one of {SOLVERS}, got {cfg.solver!r}")
     nc, _, nv = jac_site.shape
@@ -214,7 +212,7 @@ def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
         # x* − x' = W⁻¹ Aᵀ y, so A (x* − x') = S y with S = A W⁻¹ Aᵀ (full row rank A).
         y = jnp.linalg.solve(A @ jnp.linalg.solve(Q, A.T), A @ (x - x0))
     else:
-        WiAt = _metric_inv_rows(A, M, M_chol, nv, cfg, Minv_AqT)  # (n, m)
+        WiAt = _metric_inv_rows(A, M, nv, cfg, Minv_AqT)  # (n, m)
         S = A @ WiAt                                     # (m, m)
         lo, hi = _bounds(height, b, dt, cfg)
         y = solve_box_qp(S, A @ x0, lo.reshape(-1), hi.reshape(-1), iters=cfg.box_iters, kernel=cfg.box_kernel)

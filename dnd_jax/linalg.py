@@ -142,9 +142,9 @@ def cho_solve(L, B):
     return _cho_solve_seq(jnp.tril(L), B)
 
 
-# Whether "auto" picks the Pallas kernel on a GPU (float32, when it fits). Off until the kernel
-# has been compiled and timed on a GPU: written and checked in Pallas's interpreter and in the
-# Triton lowering only (benchmarks/NOTES.md); ``kernel="pallas"`` asks for it.
+# Whether "auto" picks the Pallas kernel on a GPU (float32, when it fits). Off: timed on an
+# H100 (2026-12-14, benchmarks/NOTES.md) it was no faster than cuSOLVER at batch 1 (≈ 80 vs
+# ≈ 87 µs) and slower batched; ``kernel="pallas"`` asks for it.
 AUTO_KERNEL_ON_GPU = False
 
 
@@ -157,13 +157,13 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     interpreter (tests)."""
     if kernel not in SOLVE_KERNELS:
         raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
-    from dnd_jax.linalg_pallas import fits
+    from dnd_jax.linalg_pallas import TILE, fits
 
     if kernel == "auto":
         gpu32 = jax.default_backend() == "gpu" and jnp.dtype(dtype) == jnp.float32
         return "pallas" if AUTO_KERNEL_ON_GPU and gpu32 and fits(n, k) else "xla"
     if kernel != "xla" and not fits(n, k):
-        raise ValueError(f"B: kernel {kernel!r} needs n + k ≤ 128, got n = {n}, k = {k}")
+        raise ValueError(f"B: kernel {kernel!r} needs n + k ≤ {TILE}, got n = {n}, k = {k}")
     return kernel
 
 

@@ -137,7 +137,7 @@ def test_converges_within_default_steps(states):
 
     def reduced(j, h, R, v, vt, b, M, iters):
         A = contact.world_velocity_rows(j, R).reshape(12, 78)
-        S = A @ contact._metric_inv_rows(A, M, None, 75, cfg)
+        S = A @ contact._metric_inv_rows(A, M, 75, cfg)
         lo, hi = contact._bounds(h, b, DT, cfg)
         return boxqp.solve_box_qp_with_info(S, A @ jnp.concatenate([v, vt]), lo.reshape(-1),
                                             hi.reshape(-1), iters=iters)
