@@ -60,6 +60,7 @@ from flax import struct
 from dnd_jax import linalg
 from dnd_jax.boxqp import DEFAULT_ITERS, solve_box_qp
 from dnd_jax.precision import physics
+from dnd_jax.rotations import matvec3
 from dnd_jax.qp import solve_qp
 
 ROOT_TRANS_COLS = slice(0, 3)
@@ -93,14 +94,15 @@ def world_velocity_rows(jac_site, R_cam):
     """A_j = [R_camᵀ (J_{v,j} − S), I₃] for each contact.  (nc, 3, nv), (3, 3) → (nc, 3, nv + 3)."""
     nc, _, nv = jac_site.shape
     S = jnp.zeros((3, nv), jac_site.dtype).at[:, ROOT_TRANS_COLS].set(jnp.eye(3, dtype=jac_site.dtype))
-    rel = jnp.einsum("ik,jkv->jiv", R_cam.T, jac_site - S[None])  # R_camᵀ (J_j − S)
+    d = jac_site - S[None]
+    rel = sum(R_cam[k][None, :, None] * d[:, k:k + 1, :] for k in range(3))  # R_camᵀ (J_j − S), as in rotations.matmul3
     eye = jnp.broadcast_to(jnp.eye(3, dtype=jac_site.dtype), (nc, 3, 3))
     return jnp.concatenate([rel, eye], axis=-1)
 
 
 def world_points(site_pos, q_root, q_trans, R_cam):
     """World positions of camera-frame points: R_camᵀ (p − q[0:3]) + q_trans.  (nc, 3) → (nc, 3)."""
-    return (site_pos - q_root) @ R_cam + q_trans
+    return matvec3(R_cam.T, site_pos - q_root) + q_trans
 
 
 def _total_mass(M, cfg: ContactQPConfig):

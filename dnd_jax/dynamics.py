@@ -63,7 +63,7 @@ from dnd_jax import kinematic_tree as kt
 from dnd_jax.body import Body, paper_to_qpos
 from dnd_jax.mjx_backend import mjx
 from dnd_jax.precision import physics
-from dnd_jax.rotations import skew
+from dnd_jax.rotations import matmul3, matvec3, skew
 
 
 @struct.dataclass
@@ -236,7 +236,7 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
     mass, M = _mass_matrix(body, pos)
     jac, jacr, inertia = pos.jac_com, pos.jacr_com, pos.inertia
     force = mass[:, None] * (dv - g)  # Newton at each COM
-    torque = jnp.einsum("bij,bj->bi", inertia, dw) + jnp.cross(w, jnp.einsum("bij,bj->bi", inertia, w))  # Euler
+    torque = matvec3(inertia, dw) + jnp.cross(w, matvec3(inertia, w))  # Euler
     bias = jnp.einsum("bik,bi->k", jac, force) + jnp.einsum("bik,bi->k", jacr, torque)
     return Quantities(M=M, bias=bias, com=pos.com, mass=mass, jac_com=jac, jacr_com=jacr,
                       jac_site=pos.jac_site, site_pos=pos.site_pos, joints=pos.frames.pos,
@@ -263,7 +263,7 @@ def _mass_matrix(body: Body, pos: kt.Positions):
     tree = kt.structure()
     cx = skew(pos.com)  # (24, 3, 3) [c]ₓ
     mc = mass[:, None, None] * cx
-    I_O = jnp.concatenate([jnp.concatenate([pos.inertia + jnp.swapaxes(cx, -1, -2) @ mc, mc], -1),
+    I_O = jnp.concatenate([jnp.concatenate([pos.inertia + matmul3(jnp.swapaxes(cx, -1, -2), mc), mc], -1),
                            jnp.concatenate([-mc, mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
     I_c = jnp.einsum("bd,dij->bij", jnp.asarray(desc, dt), I_O)  # (24, 6, 6) composite inertias
     # s_k = (ω, v_O): a hinge turns about its axis a through its anchor x (v_O = x × a), a slide

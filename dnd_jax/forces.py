@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from dnd_jax.constants import GRAVITY
+from dnd_jax.rotations import matvec3
 
 
 def normalize_gravity(g, magnitude: float = GRAVITY):
@@ -66,12 +67,12 @@ def inertial_force(jac_com, mass, com, com_vel, a_ine, omega, omega_dot=None,
         acc = acc + jnp.cross(jnp.broadcast_to(omega_dot, com.shape), com)
     out = -jnp.einsum("bkv,b,bk->v", jac_com, mass, acc)
     if inertia is not None:
-        Iw = jnp.einsum("bij,j->bi", inertia, omega)             # I ω
-        Iwb = jnp.einsum("bij,bj->bi", inertia, body_omega)      # I ω_b
+        Iw = matvec3(inertia, omega)             # I ω
+        Iwb = matvec3(inertia, body_omega)       # I ω_b
         torque = (jnp.cross(w, Iw) + jnp.cross(w, Iwb) + jnp.cross(body_omega, Iw)
-                  - jnp.einsum("bij,bj->bi", inertia, jnp.cross(body_omega, w)))
+                  - matvec3(inertia, jnp.cross(body_omega, w)))
         if omega_dot is not None:
-            torque = torque + jnp.einsum("bij,j->bi", inertia, omega_dot)
+            torque = torque + matvec3(inertia, omega_dot)
         out = out - jnp.einsum("bkv,bk->v", jacr_com, torque)
     return out
 

@@ -108,6 +108,11 @@ def _resolve_params(params, config, frontend: str = "backbone"):
         config = config or bundled_cfg
     if config is None:
         raise ValueError("config: expected the ModelConfig of params (dnd_jax.checkpoint.load returns it)")
+    # On the device once per call (checkpoints load as NumPy): a jitted call given NumPy
+    # arguments copies them in every window and returns only when done. Device arrays are left
+    # alone (a device_put of each of the 90 leaves costs ≈ 1 ms on the H100 host).
+    if any(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(params)):
+        params = jax.device_put(params)
     return params, config
 
 
@@ -136,6 +141,15 @@ def _window_step_motion(cfg: model_lib.ModelConfig):
         return model_lib.forward_motion(params, cfg, q_kin, betas, state, first=first)
 
     return jax.jit(step)
+
+
+def _to_device(*arrays) -> tuple:
+    """A window's host (NumPy) arguments as device arrays, in one asynchronous transfer.
+
+    Why not hand NumPy to the jitted step: a call given NumPy arguments returns only once the
+    computation has finished (measured on the CPU: 8.8 ms against 0.3 ms with device arrays), so
+    the next window's host work (crops, padding) could not overlap this window's compute."""
+    return tuple(jax.device_put(arrays))
 
 
 def _pad(x: np.ndarray, n: int) -> np.ndarray:
@@ -189,13 +203,16 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         valid = np.ones(T, bool)
         step = _window_step(config)
 
-    # Host (NumPy) arguments: they travel with the jitted call; no eager device op per window.
     if frontend == "mediapipe":
-        run = lambda sl, first, state: step(params, _pad(q_kin_all[sl], win), betas, state, first)  # noqa: E731
+        def run(sl, first, state):
+            q_w, betas_w, first_w = _to_device(_pad(q_kin_all[sl], win), betas, first)
+            return step(params, q_w, betas_w, state, first_w)
     else:
         boxes32, K32 = boxes3.astype(np.float32), K.astype(np.float32)
-        run = lambda sl, first, state: step(  # noqa: E731
-            params, _pad(crops_all[sl], win), _pad(boxes32[sl], win), K32, state, first)
+
+        def run(sl, first, state):
+            crops_w, boxes_w, K_w, first_w = _to_device(_pad(crops_all[sl], win), _pad(boxes32[sl], win), K32, first)
+            return step(params, crops_w, boxes_w, K_w, state, first_w)
     return _run_windows(run, T, win, valid, model_fps, progress)
 
 
@@ -255,5 +272,7 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     step = _window_step_motion(config)
     win = config.window
     T = q_kin.shape[0]
-    run = lambda sl, first, state: step(params, _pad(q_kin[sl], win), betas, state, first)  # noqa: E731
+    def run(sl, first, state):
+        q_w, betas_w, first_w = _to_device(_pad(q_kin[sl], win), betas, first)
+        return step(params, q_w, betas_w, state, first_w)
     return _run_windows(run, T, win, np.ones(T, bool), model_fps, progress)

@@ -40,7 +40,7 @@ from flax import struct
 
 from dnd_jax import constants as C
 from dnd_jax.body import Body, _template
-from dnd_jax.rotations import euler_to_matrix, quat_to_matrix
+from dnd_jax.rotations import euler_to_matrix, matmul3, matvec3, quat_to_matrix
 
 N = C.N_JOINTS  # 24 bodies, SMPL order
 SLIDE, HINGE = 2, 3  # mjtJoint
@@ -143,13 +143,13 @@ def frames(body: Body, q) -> Frames:
     t = jnp.concatenate([off, jnp.zeros((1, 3), dt)])
     for up in tree.jump:
         Ru, tu = R[up], t[up]
-        R, t = Ru @ R, tu + jnp.einsum("bij,bj->bi", Ru, t)
+        R, t = matmul3(Ru, R), tu + matvec3(Ru, t)
     rot, pos = R[:N], t[:N]
     r_parent = jnp.concatenate([jnp.eye(3, dtype=dt)[None], rot[tree.parent[1:]]])  # (24, 3, 3)
     gamma = euler[:, 2]
     rz_ey = jnp.stack([-jnp.sin(gamma), jnp.cos(gamma), jnp.zeros_like(gamma)], -1)  # Rz(γ) e_y
     # Paper dof order per body (α, β, γ): axes R e_x, R_p Rz(γ) e_y, R_p e_z.
-    hinge_axes = jnp.stack([rot[:, :, 0], jnp.einsum("bij,bj->bi", r_parent, rz_ey), r_parent[:, :, 2]],
+    hinge_axes = jnp.stack([rot[:, :, 0], matvec3(r_parent, rz_ey), r_parent[:, :, 2]],
                            axis=1)  # (24, 3, 3)
     axes = jnp.concatenate([jnp.eye(3, dtype=dt), hinge_axes.reshape(-1, 3)])
     anchors = pos[tree.dof_body]
@@ -195,11 +195,11 @@ def positions(body: Body, q) -> Positions:
     bid = np.asarray(body.body_id, np.int32)
     sid = np.asarray(body.site_id, np.int32)
     fr = frames(body, q)
-    com = fr.pos + jnp.einsum("bij,bj->bi", fr.rot, m.body_ipos[bid].astype(dt))
-    site = fr.pos[tree.site_body] + jnp.einsum("bij,bj->bi", fr.rot[tree.site_body], m.site_pos[sid].astype(dt))
+    com = fr.pos + matvec3(fr.rot, m.body_ipos[bid].astype(dt))
+    site = fr.pos[tree.site_body] + matvec3(fr.rot[tree.site_body], m.site_pos[sid].astype(dt))
     owners = np.concatenate([np.arange(N, dtype=np.int32), tree.site_body])  # 24 COMs, then 4 sites
     jacp, jacr = point_jacobians(fr, jnp.concatenate([com, site]), owners)
-    r_inertial = fr.rot @ quat_to_matrix(m.body_iquat[bid].astype(dt))
-    inertia = jnp.einsum("bij,bj,bkj->bik", r_inertial, m.body_inertia[bid].astype(dt), r_inertial)
+    r_inertial = matmul3(fr.rot, quat_to_matrix(m.body_iquat[bid].astype(dt)))
+    inertia = matmul3(r_inertial * m.body_inertia[bid].astype(dt)[:, None, :], jnp.swapaxes(r_inertial, -1, -2))
     return Positions(frames=fr, com=com, site_pos=site, jac_com=jacp[:N], jacr_com=jacr[:N],
                      jac_site=jacp[N:], inertia=inertia)

@@ -25,8 +25,8 @@ diagonal halved)::
 (``sym(X) = ½ (X + Xᵀ)``: A's tangent is symmetric; only L's lower triangle is read.)
 tests/test_linalg.py checks values and gradients against JAX's own functions.
 
-``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or (``kernel=
-"pallas"``, on a GPU) by one Pallas kernel (``dnd_jax.linalg_pallas``, Gauss–Jordan on a
+``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or (on a GPU in
+float32 by default, ``AUTO_KERNEL_ON_GPU``; ``kernel="pallas"``) by one Pallas kernel (``dnd_jax.linalg_pallas``, Gauss–Jordan on a
 register tile), whose reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves
 with the same kernel.
 """
@@ -142,16 +142,18 @@ def cho_solve(L, B):
     return _cho_solve_seq(jnp.tril(L), B)
 
 
-# Whether "auto" picks the Pallas kernel on a GPU (float32, when it fits). Off: timed on an
-# H100 (2026-12-14, benchmarks/NOTES.md) it was no faster than cuSOLVER at batch 1 (≈ 80 vs
-# ≈ 87 µs) and slower batched; ``kernel="pallas"`` asks for it.
-AUTO_KERNEL_ON_GPU = False
+# Whether "auto" picks the Pallas kernel on a GPU (float32, when it fits; batches over
+# KERNEL_MAX_BATCH go to the library all the same). On: H100, 2026-12-14 (benchmarks/NOTES.md),
+# the batch-1 window took 4.51 ms with it against 4.58 ms with cuSOLVER + cuBLAS, and the host
+# enqueued it in 0.78 ms against 3.2 ms (the library calls split XLA's CUDA graphs), which is
+# what ``infer``'s windows wait on.
+AUTO_KERNEL_ON_GPU = True
 
 
 def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     """The route of ``spd_solve`` for an (n, n) system with k right-hand sides in ``dtype``:
-    ``"auto"`` → the Cholesky route (``"xla"``), or with ``AUTO_KERNEL_ON_GPU`` the Pallas kernel
-    on a GPU in float32 when it fits its tile (one launch instead of a cuSOLVER factorisation
+    ``"auto"`` → with ``AUTO_KERNEL_ON_GPU`` (on) the Pallas kernel on a GPU in float32 when it
+    fits its tile, else the Cholesky route (``"xla"``) (one launch instead of a cuSOLVER factorisation
     and two cuBLAS solves, ``dnd_jax.linalg_pallas``); ``"pallas"`` asks for the kernel whatever
     the dtype (it needs a GPU); ``"interpret"`` runs the kernel's program through Pallas's
     interpreter (tests)."""

@@ -23,9 +23,11 @@ Under ``vmap`` the kernel runs one program per state of the batch. Reverse mode 
 MuJoCo C's ``mj_solveM`` on the body's M, and that it lowers to Triton for CUDA.
 
 Measured on an H100 (2026-12-14, benchmarks/NOTES.md): ≈ 80 µs per solve at batch 1 — each
-pivot waits on two block-wide reductions, ≈ 1 µs — about the library route's ≈ 87 µs, and 2×
-slower than it batched. So it is opt-in (``kernel="pallas"``; ``linalg.AUTO_KERNEL_ON_GPU``)
-until a version with fewer synchronisations per pivot beats the library.
+pivot waits on two block-wide reductions, ≈ 1 µs — about the library route's ≈ 87 µs. The
+window is still faster with it (4.17 against 4.88 ms in one run): one kernel where the library
+route's three calls also split XLA's CUDA graphs, so the host enqueues the window in a quarter
+of the time. Batched it is 2× slower than the library, so "auto" takes it on a GPU only up to
+``linalg.KERNEL_MAX_BATCH`` systems (``linalg.AUTO_KERNEL_ON_GPU``).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ One step (camera frame unless marked; DESIGN.md §4):
    ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
    inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
 3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` (Eq. 9; ``linalg.spd_solve``:
-   Cholesky, or one Pallas kernel on a GPU with ``solve_kernel="pallas"``; the same solve also
+   Cholesky, or on a GPU one Pallas kernel, ``dnd_jax.linalg_pallas``; the same solve also
    gives the contact QP's M⁻¹ A_qᵀ, ``contact.shares_mass_solve``);
 4. camera orientation ``R_cam ← exp(−[ω_ine dt]) R_cam``;
 5. trajectory forward dynamics ``q̈_trans = R_camᵀ (η + ĥ_grf[0:3] − h_g[0:3]) / m`` (Eq. 10,
@@ -38,10 +38,10 @@ from dnd_jax import constants as C
 from dnd_jax import contact, dynamics, forces, linalg
 from dnd_jax.body import Body
 from dnd_jax.precision import physics
-from dnd_jax.rotations import so3_exp
+from dnd_jax.rotations import matmul3, matvec3, so3_exp
 
 MODES = ("dynamics", "acc", "vel")
-GPU_UNROLL = 4  # RolloutConfig.unroll's auto value on a GPU (H100 benchmark: 5.09 ms/window vs 5.84 at 1; 16: slower, benchmarks/NOTES.md)
+GPU_UNROLL = 4  # RolloutConfig.unroll's auto value on a GPU (H100, 2026-12-14: 4.17 ms/window vs 4.73 at 1; 16: slower, benchmarks/NOTES.md)
 
 
 @struct.dataclass
@@ -65,9 +65,9 @@ class RolloutConfig:
     # frames per iteration of the compiled scan (jax.lax.scan's unroll; the motion is the same):
     # 0 = auto, 4 on a GPU (fewer loop trips to the host: benchmarks/NOTES.md), 1 elsewhere
     unroll: int = struct.field(pytree_node=False, default=0)
-    # Eq. 9's solve with M (linalg.spd_solve): "auto" = the Cholesky route ("xla"; the Pallas
-    # kernel only where linalg.AUTO_KERNEL_ON_GPU), or "xla", "pallas" (dnd_jax.linalg_pallas,
-    # one kernel on a GPU), "interpret"
+    # Eq. 9's solve with M (linalg.spd_solve): "auto" = the Pallas kernel on a GPU in float32
+    # (linalg.AUTO_KERNEL_ON_GPU, up to linalg.KERNEL_MAX_BATCH systems), else the Cholesky
+    # route; or "xla" (Cholesky), "pallas" (dnd_jax.linalg_pallas), "interpret"
     solve_kernel: str = struct.field(pytree_node=False, default="auto")
 
     @property
@@ -208,7 +208,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     else:
         inertial = jnp.zeros_like(tau)
     # Camera orientation from ω_ine (the pseudocode's rot_cam + w_ine·dt, exactly).
-    R_next = so3_exp(-x["omega_ine"] * dt) @ R_cam
+    R_next = matmul3(so3_exp(-x["omega_ine"] * dt), R_cam)
     Minv_AqT = None
     if cfg.mode == "dynamics":
         rhs = tau + h_grf - h_g - h_c + inertial  # Eq. 9
@@ -231,9 +231,9 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     m = jnp.sum(Qs.mass) if cfg.traj_mass == "total" else Qs.mass[C.JOINT["pelvis"]]
     if cfg.mode == "dynamics":
         f_cam = x["eta"] + h_grf[C.ROOT_TRANS] - h_g[C.ROOT_TRANS]
-        qd_trans_new = state.qd_trans + (R_next.T @ f_cam) / m * dt  # Eq. 12
+        qd_trans_new = state.qd_trans + matvec3(R_next.T, f_cam) / m * dt  # Eq. 12
     else:  # the baselines: the world root follows the camera-frame root velocity
-        qd_trans_new = R_next.T @ qd_new[C.ROOT_TRANS]
+        qd_trans_new = matvec3(R_next.T, qd_new[C.ROOT_TRANS])
     sites_world = contact.world_points(Qs.site_pos, q[C.ROOT_TRANS], state.q_trans, R_cam)
     if cfg.qp:  # Eq. 15; the projection also returns the points' world velocities A x*
         qd_new, qd_trans_new, vel_world, impulse = contact.project(
@@ -250,7 +250,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     f_b = b[:, None] * lam
     joints_world = contact.world_points(Qs.joints, q[C.ROOT_TRANS], state.q_trans, R_cam)
     rec = dict(q=q, qd=qd, q_trans=state.q_trans, qd_trans=state.qd_trans, R_cam=R_cam,
-               contact_weight=b, contact_force=f_b, contact_force_world=f_b @ R_cam,
+               contact_weight=b, contact_force=f_b, contact_force_world=matvec3(R_cam.T, f_b),
                torque=tau, joints_cam=Qs.joints, joints_world=joints_world,
                contact_pos_world=sites_world, contact_vel_world=vel_world, constraint_force_world=f_qp)
     return new, rec

@@ -44,24 +44,37 @@ def skew(v):
     )
 
 
-def _rx(a):
-    c, s, o, i = jnp.cos(a), jnp.sin(a), jnp.zeros_like(a), jnp.ones_like(a)
-    return jnp.stack([jnp.stack([i, o, o], -1), jnp.stack([o, c, -s], -1), jnp.stack([o, s, c], -1)], -2)
+def matmul3(a, b):
+    """``a @ b`` for 3 × 3 blocks, written as three broadcast products.  (..., 3, 3) and
+    (..., 3, k), batch dimensions broadcast, → (..., 3, k).
+
+    The same sums as a dot, in float32 exactly (no TF32 on a GPU, whatever the precision setting).
+    Why not ``@``: on a GPU XLA gives every dot a kernel of its own and ends the fusions around it,
+    and at batch 1 each kernel is a launch; elementwise products fuse with their neighbours (the
+    kinematic tree's products were ≈ 20 of the ≈ 100 kernels of a rollout step)."""
+    return a[..., :, 0:1] * b[..., 0:1, :] + a[..., :, 1:2] * b[..., 1:2, :] + a[..., :, 2:3] * b[..., 2:3, :]
 
 
-def _ry(a):
-    c, s, o, i = jnp.cos(a), jnp.sin(a), jnp.zeros_like(a), jnp.ones_like(a)
-    return jnp.stack([jnp.stack([c, o, s], -1), jnp.stack([o, i, o], -1), jnp.stack([-s, o, c], -1)], -2)
-
-
-def _rz(a):
-    c, s, o, i = jnp.cos(a), jnp.sin(a), jnp.zeros_like(a), jnp.ones_like(a)
-    return jnp.stack([jnp.stack([c, -s, o], -1), jnp.stack([s, c, o], -1), jnp.stack([o, o, i], -1)], -2)
+def matvec3(a, v):
+    """``a @ v`` for 3 × 3 blocks (see ``matmul3``).  (..., 3, 3) and (..., 3), broadcast → (..., 3)."""
+    return a[..., :, 0] * v[..., None, 0] + a[..., :, 1] * v[..., None, 1] + a[..., :, 2] * v[..., None, 2]
 
 
 def euler_to_matrix(e):
-    """Paper Euler ``(α, β, γ)`` → ``Rz(γ) Ry(β) Rx(α)``.  (..., 3) → (..., 3, 3)."""
-    return _rz(e[..., 2]) @ _ry(e[..., 1]) @ _rx(e[..., 0])
+    """Paper Euler ``(α, β, γ)`` → ``Rz(γ) Ry(β) Rx(α)``.  (..., 3) → (..., 3, 3).
+
+    The product written out (supplement Eq. 9): one fusion instead of three matrices and two dots."""
+    ca, sa = jnp.cos(e[..., 0]), jnp.sin(e[..., 0])
+    cb, sb = jnp.cos(e[..., 1]), jnp.sin(e[..., 1])
+    cg, sg = jnp.cos(e[..., 2]), jnp.sin(e[..., 2])
+    return jnp.stack(
+        [
+            jnp.stack([cg * cb, cg * sb * sa - sg * ca, cg * sb * ca + sg * sa], -1),
+            jnp.stack([sg * cb, sg * sb * sa + cg * ca, sg * sb * ca - cg * sa], -1),
+            jnp.stack([-sb, cb * sa, cb * ca], -1),
+        ],
+        -2,
+    )
 
 
 def matrix_to_euler(R):
@@ -112,7 +125,7 @@ def axis_angle_to_matrix(r):
     b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / (t * t))  # (1 − cos θ) / θ²
     K = skew(r)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=r.dtype), K.shape)
-    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    return eye + a[..., None, None] * K + b[..., None, None] * matmul3(K, K)
 
 
 so3_exp = axis_angle_to_matrix

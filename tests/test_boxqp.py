@@ -123,10 +123,12 @@ def test_project_float32_close_to_float64(states):
     assert out32.qd.dtype == jnp.float32
     err = np.abs(np.asarray(out32.qd, np.float64) - np.asarray(out64.qd)).max()
     assert err <= 1e-3 * np.abs(np.asarray(out64.qd)).max(), err
-    # The contact velocities stay inside their boxes (to float32 rounding of the bounds).
+    # The contact velocities stay inside their boxes, to float32 rounding: of the bounds, and of
+    # A x* itself, a 78-term sum whose rounding (≈ 1e-5 here) scales with the contact's speed.
     half = 0.01 / np.maximum(states["b"], 1e-3)
     v = np.asarray(out32.vel_world)
-    assert np.all(np.abs(v[..., :2]) <= half[..., None] * (1 + 1e-4) + 1e-5)
+    speed = np.abs(v).max(axis=-1, keepdims=True)
+    assert np.all(np.abs(v[..., :2]) <= half[..., None] * (1 + 1e-4) + 1e-5 + 1e-4 * speed)
 
 
 def test_converges_within_default_steps(states):

@@ -24,7 +24,7 @@ _NAMES = ("euler_to_matrix", "matrix_to_euler", "euler_rate_matrix", "axis_angle
           "axis_angle_to_quat", "quat_to_axis_angle", "quat_to_matrix", "matrix_to_quat",
           "matrix_to_axis_angle", "euler_to_quat", "quat_to_euler", "axis_angle_to_euler",
           "euler_to_axis_angle", "quat_mul", "quat_conj", "quat_slerp", "geodesic_angle", "skew",
-          "unwrap_euler")
+          "unwrap_euler", "matmul3", "matvec3")
 R = SimpleNamespace(**{name: jax.jit(getattr(rotations, name)) for name in _NAMES})
 
 N_RANDOM = 200
@@ -159,6 +159,17 @@ def test_quat_mul_and_conj_match_scipy_composition(rng):
 def test_skew_is_the_cross_product(rng):
     v, u = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
     np.testing.assert_allclose(np.einsum("nij,nj->ni", R.skew(jnp.asarray(v)), u), np.cross(v, u), atol=ATOL)
+
+
+def test_written_out_3x3_products_are_numpy_matmul(rng):
+    """``matmul3``/``matvec3`` (the fusible products) = NumPy's matmul, batch dims broadcast."""
+    a, b = rng.normal(size=(5, 1, 3, 3)), rng.normal(size=(4, 3, 3))
+    np.testing.assert_allclose(R.matmul3(jnp.asarray(a), jnp.asarray(b)), a @ b, atol=ATOL)
+    wide = rng.normal(size=(4, 3, 7))  # (3, k) right factors
+    np.testing.assert_allclose(R.matmul3(jnp.asarray(a), jnp.asarray(wide)), a @ wide, atol=ATOL)
+    v = rng.normal(size=(4, 3))
+    np.testing.assert_allclose(R.matvec3(jnp.asarray(a), jnp.asarray(v)), (a @ v[..., None])[..., 0], atol=ATOL)
+    np.testing.assert_allclose(R.matvec3(jnp.asarray(b[0]), jnp.asarray(v)), v @ b[0].T, atol=ATOL)  # one matrix, many vectors
 
 
 def test_geodesic_angle_matches_scipy_magnitude(rng):
