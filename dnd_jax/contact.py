@@ -60,8 +60,8 @@ from flax import struct
 from dnd_jax import linalg
 from dnd_jax.boxqp import DEFAULT_ITERS, solve_box_qp
 from dnd_jax.precision import physics
-from dnd_jax.rotations import matvec3
 from dnd_jax.qp import solve_qp
+from dnd_jax.rotations import matvec3
 
 ROOT_TRANS_COLS = slice(0, 3)
 N_TRAJ = 3  # q̇_trans
@@ -95,7 +95,8 @@ def world_velocity_rows(jac_site, R_cam):
     nc, _, nv = jac_site.shape
     S = jnp.zeros((3, nv), jac_site.dtype).at[:, ROOT_TRANS_COLS].set(jnp.eye(3, dtype=jac_site.dtype))
     d = jac_site - S[None]
-    rel = sum(R_cam[k][None, :, None] * d[:, k:k + 1, :] for k in range(3))  # R_camᵀ (J_j − S), as in rotations.matmul3
+    rel = sum(R_cam[k][None, :, None] * d[:, k:k + 1, :] for k in range(3))  # R_camᵀ (J_j − S), written out
+    # as in rotations.matmul3: a dot here would be a GPU kernel of its own
     eye = jnp.broadcast_to(jnp.eye(3, dtype=jac_site.dtype), (nc, 3, 3))
     return jnp.concatenate([rel, eye], axis=-1)
 

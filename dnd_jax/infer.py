@@ -272,6 +272,7 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     step = _window_step_motion(config)
     win = config.window
     T = q_kin.shape[0]
+
     def run(sl, first, state):
         q_w, betas_w, first_w = _to_device(_pad(q_kin[sl], win), betas, first)
         return step(params, q_w, betas_w, state, first_w)

@@ -26,8 +26,8 @@ diagonal halved)::
 tests/test_linalg.py checks values and gradients against JAX's own functions.
 
 ``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or (on a GPU in
-float32 by default, ``AUTO_KERNEL_ON_GPU``; ``kernel="pallas"``) by one Pallas kernel (``dnd_jax.linalg_pallas``, Gauss–Jordan on a
-register tile), whose reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves
+float32 by default, ``AUTO_KERNEL_ON_GPU``; ``kernel="pallas"``) by one Pallas kernel
+(``dnd_jax.linalg_pallas``, Gauss–Jordan on a register tile), whose reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves
 with the same kernel.
 """
 
@@ -153,10 +153,10 @@ AUTO_KERNEL_ON_GPU = True
 def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     """The route of ``spd_solve`` for an (n, n) system with k right-hand sides in ``dtype``:
     ``"auto"`` → with ``AUTO_KERNEL_ON_GPU`` (on) the Pallas kernel on a GPU in float32 when it
-    fits its tile, else the Cholesky route (``"xla"``) (one launch instead of a cuSOLVER factorisation
-    and two cuBLAS solves, ``dnd_jax.linalg_pallas``); ``"pallas"`` asks for the kernel whatever
-    the dtype (it needs a GPU); ``"interpret"`` runs the kernel's program through Pallas's
-    interpreter (tests)."""
+    fits its tile (one launch instead of a cuSOLVER factorisation and two cuBLAS solves,
+    ``dnd_jax.linalg_pallas``), else the Cholesky route (``"xla"``); ``"pallas"`` asks for the
+    kernel whatever the dtype (it needs a GPU); ``"interpret"`` runs the kernel's program
+    through Pallas's interpreter (tests)."""
     if kernel not in SOLVE_KERNELS:
         raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
     from dnd_jax.linalg_pallas import TILE, fits

@@ -48,7 +48,8 @@ def matmul3(a, b):
     """``a @ b`` for 3 × 3 blocks, written as three broadcast products.  (..., 3, 3) and
     (..., 3, k), batch dimensions broadcast, → (..., 3, k).
 
-    The same sums as a dot, in float32 exactly (no TF32 on a GPU, whatever the precision setting).
+    The same sums as a dot, at full float32 precision whatever the matmul precision setting (no
+    TF32 on a GPU).
     Why not ``@``: on a GPU XLA gives every dot a kernel of its own and ends the fusions around it,
     and at batch 1 each kernel is a launch; elementwise products fuse with their neighbours (the
     kinematic tree's products were ≈ 20 of the ≈ 100 kernels of a rollout step)."""

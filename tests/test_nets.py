@@ -114,6 +114,21 @@ def test_dynet_outputs_at_initialisation(dnd):
     assert np.all(np.asarray(out.root_residual) == 0)
 
 
+def test_unrolled_gru_gives_the_same_outputs(dnd, monkeypatch):
+    """The GPU's setting (the GRU's 16 frames unrolled, ``dynet.RNN_UNROLL``) against flax's
+    plain scan on this CPU: the same parameters give the same outputs, to float32 rounding
+    (XLA fuses the unrolled steps differently)."""
+    from dnd_jax.nets import dynet
+
+    nets, (params, out), _ = dnd
+    monkeypatch.setitem(dynet.RNN_UNROLL, jax.default_backend(), T)
+    assert dynet.rnn_unroll(T) == T
+    unrolled = jax.jit(nets.dynamics.apply)(params, _window(), jnp.float32(MASS))
+    for a, b in zip(jax.tree_util.tree_leaves(unrolled), jax.tree_util.tree_leaves(out)):
+        b = np.asarray(b)
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(b).max()))
+
+
 def test_dynet_forces_scale_with_body_weight(dnd):
     """λ, η are in units of the body's weight: a 90 kg body gets 90/75 of the forces."""
     nets, (params, out), _ = dnd

@@ -129,6 +129,19 @@ class TemporalConv(nn.Module):
         return x
 
 
+# The GRU's time loop unrolled this many frames per compiled iteration, by backend (the same
+# outputs): on a GPU every iteration of a loop is driven from the host and its few small
+# kernels are launches, so a 16-frame window runs as one straight sequence (not yet timed on a
+# GPU: benchmarks/NOTES.md); on the CPU unrolling gained nothing (0.26 vs 0.27–0.39 ms for
+# DyNet + PD, 2-core CPU) and cost 1.2 s of compile.
+RNN_UNROLL = {"gpu": 16, "cpu": 1}
+
+
+def rnn_unroll(T: int) -> int:
+    """Frames per iteration of the GRU's scan over a window of T frames on this backend."""
+    return max(1, min(RNN_UNROLL.get(jax.default_backend(), 1), T))
+
+
 class MotionTrunk(nn.Module):
     """DyNet's trunk: features → 1D convs → bidirectional GRU.  (..., T, 75) → (..., T, 2H)."""
 
@@ -142,7 +155,8 @@ class MotionTrunk(nn.Module):
         x = TemporalConv(cfg.conv_channels, cfg.conv_kernel, cfg.conv_depth)(x)
         # The GRU's carry is created in its param dtype: keep it the compute dtype.
         cell = lambda: nn.GRUCell(cfg.gru_hidden, dtype=dt, param_dtype=dt)  # noqa: E731
-        return nn.Bidirectional(nn.RNN(cell()), nn.RNN(cell()))(x)
+        u = rnn_unroll(x.shape[-2])
+        return nn.Bidirectional(nn.RNN(cell(), unroll=u), nn.RNN(cell(), unroll=u))(x)
 
 
 def _unit(v):
