@@ -109,8 +109,8 @@ def _resolve_params(params, config, frontend: str = "backbone"):
     if config is None:
         raise ValueError("config: expected the ModelConfig of params (dnd_jax.checkpoint.load returns it)")
     # On the device once per call (checkpoints load as NumPy): a jitted call given NumPy
-    # arguments copies them in every window and returns only when done. Device arrays are left
-    # alone (a device_put of each of the 90 leaves costs ≈ 1 ms on the H100 host).
+    # arguments copies them to the device in every call, here 90 leaves per window. Device
+    # arrays are left alone (a device_put of the 90 leaves costs ≈ 1 ms on the H100 host).
     if any(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(params)):
         params = jax.device_put(params)
     return params, config
@@ -144,11 +144,8 @@ def _window_step_motion(cfg: model_lib.ModelConfig):
 
 
 def _to_device(*arrays) -> tuple:
-    """A window's host (NumPy) arguments as device arrays, in one asynchronous transfer.
-
-    Why not hand NumPy to the jitted step: a call given NumPy arguments returns only once the
-    computation has finished (measured on the CPU: 8.8 ms against 0.3 ms with device arrays), so
-    the next window's host work (crops, padding) could not overlap this window's compute."""
+    """A window's host (NumPy) arguments as device arrays, in one batched transfer issued before
+    the jitted step is called (rather than one transfer per NumPy argument inside the call)."""
     return tuple(jax.device_put(arrays))
 
 

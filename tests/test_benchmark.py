@@ -41,6 +41,7 @@ def test_json_has_every_figure(result):
         for k in ("trace_s", "compile_s", "median_ms", "p90_ms", "min_ms", "n", "memory", "xla_cost"):
             assert k in fig, k
         assert fig["p90_ms"] >= fig["median_ms"] >= fig["min_ms"] > 0
+        assert fig["dispatch_ms"] > 0  # the host's share of the call
     for key in ("fwd", "fwd_bwd"):
         rows = [r for r in ro["batched"][key] if "stopped" not in r]
         assert [r["batch"] for r in rows] == ([1, 2] if key == "fwd" else [1])
@@ -145,6 +146,19 @@ def test_torch_peer_equals_the_mujoco_c_peer():
         for name in ("q", "qd", "q_trans", "qd_trans", "R_cam"):
             np.testing.assert_allclose(getattr(b, name), getattr(a, name), atol=1e-10, rtol=0, err_msg=name)
         assert np.abs(a.q - a.q[0]).max() > 1e-2  # the window moves
+
+
+def test_dispatch_time_is_the_hosts_share():
+    """``time_dispatch`` (the figures' ``dispatch_ms``) measures what the host waits for: JAX
+    returns from a jitted call before its work is done (asynchronous dispatch), so the host's
+    share of a long computation is a small part of it; a call that waits for its result (a
+    copy to NumPy) takes the whole time."""
+    f = jax.jit(lambda x: jax.lax.fori_loop(0, 60, lambda i, a: jnp.tanh(a @ a), x))
+    x = jax.device_put(np.full((384, 384), 0.01, np.float32))
+    jax.block_until_ready(f(x))
+    full = timing.time_calls(lambda: jax.block_until_ready(f(x)), repeats=5, min_repeats=5, budget_s=10).median_s
+    assert timing.time_dispatch(lambda: f(x), 5) < 0.5 * full
+    assert timing.time_dispatch(lambda: np.asarray(f(x)), 5) > 0.5 * full
 
 
 def test_backend_settings_name_their_same_run_baselines():

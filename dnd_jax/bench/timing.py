@@ -254,6 +254,26 @@ def time_calls(fn: Callable[[], Any], *, repeats: int, min_repeats: int, budget_
     return Timing(median_s=statistics.median(s), p90_s=p90, min_s=s[0], mean_s=statistics.fmean(s), n=len(s))
 
 
+# The host's share of a call (``dispatch_ms``) is timed for calls up to this long, this many times.
+DISPATCH_MAX_S = 0.1
+DISPATCH_CALLS = 20
+
+
+def time_dispatch(call: Callable[[], Any], n: int) -> float:
+    """Median seconds for ``call()`` to return, each result awaited outside the timed span.
+
+    The host's share of a call: on a GPU the time to enqueue its kernels, or the whole call
+    where the host must drive it (a loop it steps, a NumPy argument it waits on). Where it is
+    close to the call's time, the host is the bottleneck and ``infer``'s windows cannot overlap."""
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        out = call()
+        times.append(time.perf_counter() - t)
+        _block(out)
+    return statistics.median(times)
+
+
 def _memory_of(compiled) -> dict:
     try:
         m = compiled.memory_analysis()
@@ -302,6 +322,8 @@ def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = 
                         min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s, warmup=bcfg.warmup)
     out = {"trace_s": t1 - t0, "compile_s": t2 - t1, **timing.to_dict(),
            "memory": _memory_of(compiled), "xla_cost": _cost_of(compiled)}
+    if timing.median_s <= DISPATCH_MAX_S:
+        out["dispatch_ms"] = 1e3 * time_dispatch(lambda: compiled(*args), DISPATCH_CALLS)
     peak = peak_device_memory()
     if peak is not None:
         out["peak_device_bytes"] = peak
@@ -897,7 +919,8 @@ def template_mj_model():
 
 
 def _fmt_ms(fig: dict) -> str:
-    return f"{fig['median_ms']:9.3f} {fig['p90_ms']:9.3f}"
+    host = f" {fig['dispatch_ms']:9.3f}" if "dispatch_ms" in fig else ""
+    return f"{fig['median_ms']:9.3f} {fig['p90_ms']:9.3f}{host}"
 
 
 def format_table(res: dict) -> str:
@@ -906,7 +929,7 @@ def format_table(res: dict) -> str:
     ro = res["rollout"]
     lines = [f"dnd_jax benchmark — {env['device']} ({env['host_cpu_count']} host CPUs), jax {env['jax']}, "
              f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {ro['dtype']}, T = {ro['T']}, {env['date']}",
-             "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s}"]
+             "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s} {'host ms':>9s}"]
     if res.get("peers", {}).get("reference", {}).get("timed_motion_finite") is False:
         lines[1:1] = ["", f"WARNING: the timed {ro['dtype']} rollout's motion is not finite (NaN or inf): "
                       "these figures are not of a working program"]
@@ -981,7 +1004,8 @@ def format_table(res: dict) -> str:
             g = fw["batch1"].get("fwd_bwd")
             lines.append(f"  {'window':12s} fwd {f['median_ms']:9.3f} ms (compile {f['compile_s']:.1f} s)   "
                          + (f"fwd+bwd {g['median_ms']:9.3f} ms (compile {g['compile_s']:.1f} s)" if g else "")
-                         + f"   params {fw['params']}")
+                         + f"   params {fw['params']}"
+                         + (f"   host {f['dispatch_ms']:.3f} ms" if "dispatch_ms" in f else ""))
             for r in fw["batched"]["fwd"]:
                 if "stopped" not in r and r["batch"] > 1:
                     lines.append(f"  {'':12s} batch {r['batch']:5d}: {r['per_window_ms']:9.3f} ms/window, "
