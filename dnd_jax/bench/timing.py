@@ -263,8 +263,9 @@ def time_dispatch(call: Callable[[], Any], n: int) -> float:
     """Median seconds for ``call()`` to return, each result awaited outside the timed span.
 
     The host's share of a call: on a GPU the time to enqueue its kernels, or the whole call
-    where the host must drive it (a loop it steps, a NumPy argument it waits on). Where it is
-    close to the call's time, the host is the bottleneck and ``infer``'s windows cannot overlap."""
+    where the host must wait inside it (a loop whose every trip it decides, a result it copies
+    back). Where it is close to the call's time, the host is the bottleneck and ``infer``'s
+    windows cannot overlap."""
     times = []
     for _ in range(n):
         t = time.perf_counter()
