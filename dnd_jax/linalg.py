@@ -41,7 +41,7 @@ from jax.scipy.linalg import solve_triangular
 
 __all__ = ["SOLVE_KERNELS", "cho_solve", "cholesky", "resolve_solve_kernel", "spd_solve"]
 
-SOLVE_KERNELS = ("auto", "xla", "pallas", "interpret")
+SOLVE_KERNELS = ("auto", "xla", "pallas", "interpret", "pallas_blocked", "interpret_blocked")
 
 
 def _sequential() -> bool:
@@ -156,15 +156,18 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     fits its tile (one launch instead of a cuSOLVER factorisation and two cuBLAS solves,
     ``dnd_jax.linalg_pallas``), else the Cholesky route (``"xla"``); ``"pallas"`` asks for the
     kernel whatever the dtype (it needs a GPU); ``"interpret"`` runs the kernel's program
-    through Pallas's interpreter (tests)."""
+    through Pallas's interpreter (tests); ``"pallas_blocked"`` / ``"interpret_blocked"`` the same
+    for the blocked elimination (``linalg_pallas.solve_blocked``, opt-in)."""
     if kernel not in SOLVE_KERNELS:
         raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
-    from dnd_jax.linalg_pallas import TILE, fits
+    from dnd_jax.linalg_pallas import TILE, fits, fits_blocked
 
     if kernel == "auto":
         gpu32 = jax.default_backend() == "gpu" and jnp.dtype(dtype) == jnp.float32
         return "pallas" if AUTO_KERNEL_ON_GPU and gpu32 and fits(n, k) else "xla"
-    if kernel != "xla" and not fits(n, k):
+    if kernel.endswith("_blocked") and not fits_blocked(n, k):
+        raise ValueError(f"B: kernel {kernel!r} needs ⌈n / 16⌉ · 16 + k ≤ {TILE}, got n = {n}, k = {k}")
+    if kernel in ("pallas", "interpret") and not fits(n, k):
         raise ValueError(f"B: kernel {kernel!r} needs n + k ≤ {TILE}, got n = {n}, k = {k}")
     return kernel
 
@@ -177,43 +180,45 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
 KERNEL_MAX_BATCH: int | None = 256
 
 
-def _kernel_call(interpret, M, B):
-    from dnd_jax.linalg_pallas import solve
+def _kernel_call(route: str, M, B):
+    """One kernel solve; route: one of SOLVE_KERNELS' kernel routes."""
+    from dnd_jax.linalg_pallas import solve, solve_blocked
 
-    return solve(_sym(M), B, interpret=interpret)
+    fn = solve_blocked if route.endswith("_blocked") else solve
+    return fn(_sym(M), B, interpret=route.startswith("interpret"))
 
 
-@functools.lru_cache(maxsize=2)
-def _kernel_primal(interpret: bool):
+@functools.lru_cache(maxsize=4)
+def _kernel_primal(route: str):
     """The kernel's solve, with a batching rule that picks the route by the batch's size."""
 
     @jax.custom_batching.custom_vmap
     def primal(M, B):
-        return _kernel_call(interpret, M, B)
+        return _kernel_call(route, M, B)
 
     @primal.def_vmap
     def _rule(axis_size, in_batched, M, B):
         M, B = (x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip((M, B), in_batched))
         if KERNEL_MAX_BATCH is not None and axis_size > KERNEL_MAX_BATCH:
             return jax.vmap(lambda M, B: cho_solve(cholesky(M), B))(M, B), True
-        return jax.vmap(functools.partial(_kernel_call, interpret))(M, B), True
+        return jax.vmap(functools.partial(_kernel_call, route))(M, B), True
 
     return primal
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _kernel_solve(interpret, M, B):
-    return _kernel_primal(interpret)(M, B)
+def _kernel_solve(route, M, B):
+    return _kernel_primal(route)(M, B)
 
 
-def _kernel_solve_fwd(interpret, M, B):
-    X = _kernel_solve(interpret, M, B)
+def _kernel_solve_fwd(route, M, B):
+    X = _kernel_solve(route, M, B)
     return X, (M, X)
 
 
-def _kernel_solve_bwd(interpret, res, X_bar):
+def _kernel_solve_bwd(route, res, X_bar):
     M, X = res
-    B_bar = _kernel_solve(interpret, M, X_bar)  # M symmetric: M⁻ᵀ X̄ = M⁻¹ X̄
+    B_bar = _kernel_solve(route, M, X_bar)  # M symmetric: M⁻ᵀ X̄ = M⁻¹ X̄
     return -_sym(B_bar @ X.T), B_bar
 
 
@@ -235,5 +240,5 @@ def spd_solve(M, B, kernel: str = "auto"):
     route = resolve_solve_kernel(kernel, M.shape[0], B2.shape[1], dtype)
     if route == "xla":
         return cho_solve(cholesky(M), B)
-    X = _kernel_solve(route == "interpret", M.astype(dtype), B2.astype(dtype))
+    X = _kernel_solve(route, M.astype(dtype), B2.astype(dtype))
     return X[:, 0] if B.ndim == 1 else X

@@ -28,6 +28,20 @@ window is still faster with it (4.17 against 4.88 ms in one run): one kernel whe
 route's three calls also split XLA's CUDA graphs, so the host enqueues the window in a quarter
 of the time. Batched it is 2× slower than the library, so "auto" takes it on a GPU only up to
 ``linalg.KERNEL_MAX_BATCH`` systems (``linalg.AUTO_KERNEL_ON_GPU``).
+
+``solve_blocked`` (opt-in: ``linalg.spd_solve(kernel="pallas_blocked")``, not yet run on a
+GPU) is the same elimination by ``BLOCK`` × ``BLOCK`` pivot blocks, to cut the sequential
+reductions that bound the kernel above. M is padded to n_p = ⌈n / BLOCK⌉ · BLOCK with the
+identity (the padded system is still positive definite and the padded unknowns stay zero),
+and for each block R of rows and columns
+
+    D⁻¹ ← (A[R, R])⁻¹  (in-place Gauss–Jordan on the BLOCK × BLOCK block: BLOCK small pivots),
+    P ← D⁻¹ A[R, :],   A ← A − A[:, R] P,   A[R, :] ← P,
+
+where A[R, :], A[:, R] and the update are products with the 0/1 selection matrices of R
+(full float32 ``dot``s: no dynamic indexing, and no reduction across the whole tile). For the
+body, 5 blocks: 80 pivots on a 16 × 16 block and 30 tile-sized products, against 75 pivots
+that each reduce the 128 × 128 tile twice.
 """
 
 from __future__ import annotations
@@ -65,24 +79,99 @@ def _kernel(n, A_ref, X_ref):
     X_ref[...] = lax.fori_loop(0, n, pivot, A)
 
 
+BLOCK = 16  # pivot block of solve_blocked: Triton's smallest dot operand dimension
+
+
+def fits_blocked(n: int, k: int) -> bool:
+    """Whether an (n, n) system with k right-hand sides fits ``solve_blocked``'s tile."""
+    return 1 <= n and 1 <= k and -(-n // BLOCK) * BLOCK + k <= TILE
+
+
+def _dot(a, b):
+    return jnp.dot(a, b, precision=lax.Precision.HIGHEST, preferred_element_type=a.dtype)
+
+
+def _invert_block(D):
+    """D⁻¹ of a pivot block (BLOCK, BLOCK) by in-place Gauss–Jordan without pivoting (D is a
+    Schur complement block of a positive definite matrix, so its pivots are positive)."""
+    r = lax.broadcasted_iota(jnp.int32, D.shape, 0)
+    c = lax.broadcasted_iota(jnp.int32, D.shape, 1)
+    i = lax.broadcasted_iota(jnp.int32, (D.shape[0],), 0)
+
+    def pivot(k, D):
+        row = jnp.sum(jnp.where(r == k, D, 0.0), axis=0)   # D[k, :]
+        col = jnp.sum(jnp.where(c == k, D, 0.0), axis=1)   # D[:, k]
+        p = jnp.sum(jnp.where(i == k, row, 0.0))           # D[k, k]
+        new_row = jnp.where(i == k, 1.0, row) / p          # row k: D[k, j] / p, and 1 / p at k
+        rest = D - col[:, None] * (jnp.where(i == k, 0.0, row) / p)[None, :]
+        return jnp.where(r == k, new_row[None, :], jnp.where(c == k, (-col / p)[:, None], rest))
+
+    return lax.fori_loop(0, D.shape[0], pivot, D)
+
+
+def _blocked_kernel(n_blocks, A_ref, X_ref):
+    """Block Gauss–Jordan on the augmented tile (module docstring); blocks 0 … n_blocks−1."""
+    A = A_ref[...]
+    P = A.shape[0]
+    s_r = lax.broadcasted_iota(jnp.int32, (BLOCK, P), 0)
+    s_c = lax.broadcasted_iota(jnp.int32, (BLOCK, P), 1)
+    t_r = lax.broadcasted_iota(jnp.int32, (P, BLOCK), 0)
+    t_c = lax.broadcasted_iota(jnp.int32, (P, BLOCK), 1)
+    rows = lax.broadcasted_iota(jnp.int32, (P, P), 0)
+
+    def block(j, A):
+        S = jnp.where(s_c == s_r + j * BLOCK, 1.0, 0.0).astype(A.dtype)   # (BLOCK, P): rows R of I
+        St = jnp.where(t_r == t_c + j * BLOCK, 1.0, 0.0).astype(A.dtype)  # (P, BLOCK): its transpose
+        Rrow = _dot(S, A)                                   # A[R, :]
+        Prow = _dot(_invert_block(_dot(Rrow, St)), Rrow)    # D⁻¹ A[R, :]
+        A = A - _dot(_dot(A, St), Prow)                     # rows R become 0 here …
+        in_R = (rows >= j * BLOCK) & (rows < (j + 1) * BLOCK)
+        return jnp.where(in_R, _dot(St, Prow), A)           # … and D⁻¹ A[R, :] here
+
+    X_ref[...] = lax.fori_loop(0, n_blocks, block, A)
+
+
+def _compiler_params(interpret: bool, num_warps: int) -> dict:
+    if interpret:
+        return {}
+    from jax.experimental.pallas import triton as pl_triton
+
+    return {"compiler_params": pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)}
+
+
+def _check(M, B, fit) -> tuple[int, int]:
+    n, k = B.shape
+    if M.shape != (n, n):
+        raise ValueError(f"M: expected shape ({n}, {n}) to match B {B.shape}, got {M.shape}")
+    if not fit(n, k):
+        raise ValueError(f"B: shape {B.shape} does not fit the Pallas kernel's {TILE} × {TILE} tile")
+    return n, k
+
+
+@functools.partial(jax.jit, static_argnames=("interpret", "num_warps"))
+def solve_blocked(M, B, *, interpret: bool = False, num_warps: int = NUM_WARPS):
+    """M⁻¹ B by the blocked kernel (module docstring): M (n, n) symmetric positive definite
+    (used as given), B (n, k), ⌈n / BLOCK⌉ · BLOCK + k ≤ ``TILE``.  → (n, k)"""
+    n, k = _check(M, B, fits_blocked)
+    n_p = -(-n // BLOCK) * BLOCK
+    pad = jnp.arange(n, n_p)
+    A = (jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[pad, pad].set(1.0)
+         .at[:n, n_p:n_p + k].set(B.astype(M.dtype)))
+    X = pl.pallas_call(functools.partial(_blocked_kernel, n_p // BLOCK),
+                       out_shape=jax.ShapeDtypeStruct(A.shape, A.dtype), interpret=interpret,
+                       **_compiler_params(interpret, num_warps))(A)
+    return X[:n, n_p:n_p + k]
+
+
 @functools.partial(jax.jit, static_argnames=("interpret", "num_warps"))
 def solve(M, B, *, interpret: bool = False, num_warps: int = NUM_WARPS):
     """M⁻¹ B by the kernel: M (n, n) symmetric positive definite (used as given), B (n, k),
     n + k ≤ ``TILE``.  → (n, k)"""
-    n, k = B.shape
-    if M.shape != (n, n):
-        raise ValueError(f"M: expected shape ({n}, {n}) to match B {B.shape}, got {M.shape}")
-    if not fits(n, k):
-        raise ValueError(f"B: expected n + k ≤ {TILE} for the Pallas kernel, got shape {B.shape}")
+    n, k = _check(M, B, fits)
     A = jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[:n, n:n + k].set(B.astype(M.dtype))
-    kwargs = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as pl_triton
-
-        kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)
     X = pl.pallas_call(functools.partial(_kernel, n), out_shape=jax.ShapeDtypeStruct(A.shape, A.dtype),
-                       interpret=interpret, **kwargs)(A)
+                       interpret=interpret, **_compiler_params(interpret, num_warps))(A)
     return X[:n, n:n + k]
 
 
-__all__ = ["NUM_WARPS", "TILE", "fits", "solve"]
+__all__ = ["BLOCK", "NUM_WARPS", "TILE", "fits", "fits_blocked", "solve", "solve_blocked"]

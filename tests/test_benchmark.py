@@ -179,8 +179,9 @@ def test_backend_settings_name_their_same_run_baselines():
 
 
 def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
-    """A kernel that "auto" leaves off (Eq. 9's Pallas solve while AUTO_KERNEL_ON_GPU is off) is
-    timed beside the default on a GPU; never on this CPU, and not once "auto" picks it."""
+    """A kernel that "auto" leaves off (Eq. 9's Pallas solve while AUTO_KERNEL_ON_GPU is off, its
+    blocked elimination always) is timed beside the default on a GPU; never on this CPU, and
+    not once "auto" picks it."""
     from dnd_jax import linalg
 
     cfg = timing.BenchConfig().rollout_config()
@@ -190,7 +191,8 @@ def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
     assert timing._opt_in_settings(cfg)["pallas_solve"].solve_kernel == "pallas"
     assert timing._opt_in_settings(cfg, jnp.float64) == {}
     monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", True)
-    assert timing._opt_in_settings(cfg) == {}
+    assert set(timing._opt_in_settings(cfg)) == {"pallas_blocked_solve"}  # the blocked kernel stays opt-in
+    assert timing._opt_in_settings(cfg)["pallas_blocked_solve"].solve_kernel == "pallas_blocked"
 
 
 def test_bad_config_raises():

@@ -142,13 +142,17 @@ def mass_systems():
     return np.stack(Ms), np.stack(Bs), np.stack(Xs)
 
 
-def test_pallas_solve_equals_mujoco_c(mass_systems):
-    """The kernel's Gauss–Jordan program on the body's M (condition numbers ≈ 1e3) gives
-    MuJoCo C's M⁻¹ B, one state at a time and batched (one program per state); so does the
-    Cholesky route."""
+KERNELS = ("interpret", "interpret_blocked")  # the two Pallas programs, in Pallas's interpreter
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_pallas_solve_equals_mujoco_c(mass_systems, kernel):
+    """The kernel's Gauss–Jordan program (pivot by pivot, or by 16 × 16 blocks) on the body's M
+    (condition numbers ≈ 1e3) gives MuJoCo C's M⁻¹ B, one state at a time and batched (one
+    program per state); so does the Cholesky route."""
     M, B, X = mass_systems
-    one = jax.jit(lambda M, B: linalg.spd_solve(M, B, kernel="interpret"))
-    many = jax.jit(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel="interpret")))
+    one = jax.jit(lambda M, B: linalg.spd_solve(M, B, kernel=kernel))
+    many = jax.jit(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel=kernel)))
     chol = jax.jit(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel="xla")))
     scale = np.abs(X).max(axis=(1, 2), keepdims=True)
     got_one = np.stack([np.asarray(one(M[i], B[i])) for i in range(N_STATES)])
@@ -156,28 +160,30 @@ def test_pallas_solve_equals_mujoco_c(mass_systems):
         np.testing.assert_array_less(np.abs(got - X) / scale, 1e-9)
     cond = np.linalg.cond(M)
     assert cond.min() > 1e3  # far from the identity
-    vec = np.asarray(linalg.spd_solve(M[0], B[0, :, 0], kernel="interpret"))
+    vec = np.asarray(linalg.spd_solve(M[0], B[0, :, 0], kernel=kernel))
     np.testing.assert_allclose(vec, X[0, :, 0], rtol=0, atol=1e-9 * np.abs(X[0, :, 0]).max())
 
 
-def test_pallas_solve_float32_error_is_the_choleskys(mass_systems):
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_pallas_solve_float32_error_is_the_choleskys(mass_systems, kernel):
     """In float32 the kernel's error against MuJoCo C (float64) is no larger than that of the
     float32 Cholesky route (LAPACK here) on the same systems, within a factor of 3."""
     M, B, X = mass_systems
     M32, B32 = jnp.asarray(M, jnp.float32), jnp.asarray(B, jnp.float32)
     err = {}
-    for kernel in ("interpret", "xla"):
-        got = np.asarray(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel=kernel))(M32, B32), np.float64)
-        err[kernel] = np.abs(got - X).max() / np.abs(X).max()
-    assert err["interpret"] < max(3 * err["xla"], 1e-6), err
+    for route in (kernel, "xla"):
+        got = np.asarray(jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel=route))(M32, B32), np.float64)
+        err[route] = np.abs(got - X).max() / np.abs(X).max()
+    assert err[kernel] < max(3 * err["xla"], 1e-6), err
 
 
-def test_pallas_solve_gradients_match_jax(systems):
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_pallas_solve_gradients_match_jax(systems, kernel):
     """∂/∂M and ∂/∂B of a loss through the kernel's solve (its custom VJP solves with the same
     kernel) = JAX's derivatives of ``jnp.linalg.solve`` on sym(M), to 1e-10; batched too."""
     A, B, b, _, wx = systems
     loss = lambda solve: lambda A, B, b: jnp.sum(wx * solve(A, B)) + jnp.sum(jnp.sin(solve(A, b)))  # noqa: E731
-    ours = loss(lambda A, B: linalg.spd_solve(A, B, kernel="interpret"))
+    ours = loss(lambda A, B: linalg.spd_solve(A, B, kernel=kernel))
     ref = loss(lambda A, B: jnp.linalg.solve(0.5 * (A + A.T), B))
     A = A + 0.1 * jnp.asarray(np.random.default_rng(2).normal(size=A.shape))  # not symmetric: sym(A) is solved
     for batched in (False, True):
@@ -188,21 +194,23 @@ def test_pallas_solve_gradients_match_jax(systems):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * max(1.0, float(np.abs(want).max())))
 
 
-def test_pallas_solve_lowers_to_triton_for_cuda():
+@pytest.mark.parametrize("kernel", ["pallas", "pallas_blocked"])
+def test_pallas_solve_lowers_to_triton_for_cuda(kernel):
     """The kernel is accepted by Pallas's Triton lowering (cross-lowered for CUDA here, with no
     GPU), batched too, and its reverse mode lowers to the same kernel."""
     M = jnp.eye(C.NQ, dtype=jnp.float32) * 2.0
     B = jnp.ones((C.NQ, K_RHS), jnp.float32)
     lower = lambda f, *a: jax.jit(f).trace(*a).lower(lowering_platforms=("cuda",)).as_text()  # noqa: E731
-    solve = lambda M, B: linalg.spd_solve(M, B, kernel="pallas")  # noqa: E731
+    solve = lambda M, B: linalg.spd_solve(M, B, kernel=kernel)  # noqa: E731
     assert "triton" in lower(solve, M, B)
     assert "triton" in lower(jax.vmap(solve), jnp.stack([M] * 3), jnp.stack([B] * 3))
     assert lower(jax.grad(lambda M, B: jnp.sum(solve(M, B)), argnums=(0, 1)), M, B).count("triton") >= 2
 
 
 def test_auto_solve_kernel_rule(monkeypatch):
-    """"auto" is the Cholesky route until the kernel is switched on for GPUs; then it takes the
-    kernel only on a GPU, in float32, when n + k fits its 128 tile (never on this CPU)."""
+    """"auto" takes the kernel once it is switched on for GPUs (``AUTO_KERNEL_ON_GPU``) and then
+    only on a GPU, in float32, when n + k fits its 128 tile (never on this CPU); never the
+    blocked one."""
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "xla"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == ("pallas" if linalg.AUTO_KERNEL_ON_GPU else "xla")
@@ -211,6 +219,7 @@ def test_auto_solve_kernel_rule(monkeypatch):
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float64) == "xla"
     assert linalg.resolve_solve_kernel("auto", C.NQ, 60, jnp.float32) == "xla"
     assert linalg_pallas.fits(C.NQ, 53) and not linalg_pallas.fits(C.NQ, 54)
+    assert linalg_pallas.fits_blocked(C.NQ, 48) and not linalg_pallas.fits_blocked(C.NQ, 49)  # 75 → 80 padded
 
 
 def test_large_batches_take_the_library_route(systems, monkeypatch):
@@ -235,6 +244,8 @@ def test_spd_solve_bad_arguments_raise():
         linalg.spd_solve(jnp.eye(3), jnp.ones((4, 2)))
     with pytest.raises(ValueError, match="n \\+ k ≤ 128"):
         linalg.spd_solve(jnp.eye(100), jnp.ones((100, 40)), kernel="interpret")
+    with pytest.raises(ValueError, match="16 \\+ k ≤ 128"):
+        linalg.spd_solve(jnp.eye(75), jnp.ones((75, 49)), kernel="interpret_blocked")
     with pytest.raises(ValueError, match="M: expected a square matrix"):
         linalg.spd_solve(jnp.ones((3, 4)), jnp.ones(3))
     with pytest.raises(ValueError, match="M: expected 2 dimensions"):

@@ -411,15 +411,16 @@ def test_projection_keeps_contacts_still_and_above_ground(body):
     assert np.abs(vf[in_contact]).max() > 10 * CFG_QP.qp_cfg.eps
 
 
-def test_gpu_settings_change_no_motion(body):
-    """The GPU's speed settings — the scan unrolled 4 frames per iteration, Eq. 9's solve and
-    the box QP as Pallas kernels (run by Pallas's interpreter here) — give the default
-    program's motion, whose QPs match qpsolvers and whose dynamics match MuJoCo C (the tests
-    around this one)."""
+@pytest.mark.parametrize("solve_kernel", ["interpret", "interpret_blocked"])
+def test_gpu_settings_change_no_motion(body, solve_kernel):
+    """The GPU's speed settings — the scan unrolled 4 frames per iteration, Eq. 9's solve (its
+    default kernel, or the opt-in blocked one) and the box QP as Pallas kernels (run by Pallas's
+    interpreter here) — give the default program's motion, whose QPs match qpsolvers and whose
+    dynamics match MuJoCo C (the tests around this one)."""
     inp, st = _walk_inputs(body, np.random.default_rng(5))
     key = jax.random.PRNGKey(1)
     _, ref = _run(CFG_QP)(body, inp, st, key)
-    fast = CFG_QP.replace(unroll=4, solve_kernel="interpret", qp_cfg=CFG_QP.qp_cfg.replace(box_kernel="interpret"))
+    fast = CFG_QP.replace(unroll=4, solve_kernel=solve_kernel, qp_cfg=CFG_QP.qp_cfg.replace(box_kernel="interpret"))
     _, out = _run(fast)(body, inp, st, key)
     assert CFG_QP.scan_unroll() == 1 and fast.scan_unroll() == 4  # this CPU: auto is 1
     np.testing.assert_allclose(np.asarray(out.q), np.asarray(ref.q), rtol=0, atol=1e-10)

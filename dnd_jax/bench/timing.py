@@ -421,15 +421,16 @@ def _backend_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> tuple[dict, di
 
 def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
     """On a GPU, the configs with each kernel that ``cfg``'s "auto" leaves off turned on (Eq. 9's
-    Pallas solve while ``linalg.AUTO_KERNEL_ON_GPU`` is off): timed at batch 1 beside the
-    default in the same run."""
+    Pallas solve while ``linalg.AUTO_KERNEL_ON_GPU`` is off; its blocked elimination, always
+    opt-in): timed at batch 1 beside the default in the same run."""
     from dnd_jax import linalg
 
-    if jax.default_backend() != "gpu" or jnp.dtype(dtype) != jnp.float32:
+    if jax.default_backend() != "gpu" or jnp.dtype(dtype) != jnp.float32 or cfg.solve_kernel != "auto":
         return {}
     out = {}
-    if linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype) == "xla" and cfg.solve_kernel == "auto":
+    if linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype) == "xla":
         out["pallas_solve"] = cfg.replace(solve_kernel="pallas")
+    out["pallas_blocked_solve"] = cfg.replace(solve_kernel="pallas_blocked")
     return out
 
 
