@@ -161,6 +161,21 @@ def test_dispatch_time_is_the_hosts_share():
     assert timing.time_dispatch(lambda: np.asarray(f(x)), 5) > 0.5 * full
 
 
+def test_a_failing_opt_in_kernel_is_recorded_not_raised():
+    """An opt-in kernel that fails to compile, or whose motion is not finite, gets an error entry
+    (the run goes on); a working one gets the usual figures."""
+    bcfg = timing.BenchConfig(repeats=3, min_repeats=3, warmup=1)
+    x = (jnp.ones(3),)
+
+    def broken(x):
+        raise NotImplementedError("no Triton lowering for this op")
+
+    assert "NotImplementedError" in timing._measure_opt_in(broken, x, bcfg)["error"]
+    assert "not finite" in timing._measure_opt_in(lambda x: x / 0.0 * 0.0, x, bcfg)["error"]
+    fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg)
+    assert "error" not in fig and fig["median_ms"] > 0
+
+
 def test_backend_settings_name_their_same_run_baselines():
     """Each speed setting that differs from the plain program gets a batch-1 baseline config
     with that setting undone, and one with all of them undone (on this CPU: Cholesky and the

@@ -419,6 +419,20 @@ def _backend_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> tuple[dict, di
     return settings, variants
 
 
+def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
+    """``measure``'s figures for an opt-in kernel, or ``{"error": …}`` where it fails to compile
+    or run (an experimental kernel must not cost the rest of the run) or its motion is not
+    finite (then its figures are dropped)."""
+    try:
+        fig, compiled = measure(fn, args, bcfg)
+        finite = all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(compiled(*args)))
+    except Exception as e:  # noqa: BLE001 — recorded, not hidden
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+    if not finite:
+        return {"error": "the motion is not finite (NaN or inf)"}
+    return fig
+
+
 def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
     """On a GPU, the configs with each kernel that ``cfg``'s "auto" leaves off turned on (Eq. 9's
     Pallas solve while ``linalg.AUTO_KERNEL_ON_GPU`` is off; its blocked elimination, always
@@ -462,7 +476,7 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
                                      for name, c in variants.items()}
         opt_in = _opt_in_settings(cfg, dtype)
         if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
-            out["batch1_opt_in"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
+            out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg)
                                     for name, c in opt_in.items()}
         cache: dict[int, tuple] = {}
 
@@ -947,6 +961,9 @@ def format_table(res: dict) -> str:
     for name, f in ro.get("batch1_without", {}).items():
         lines.append(f"  {'fwd, ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
     for name, f in ro.get("batch1_opt_in", {}).items():
+        if "error" in f:
+            lines.append(f"  {'fwd, with ' + name:32s} failed: {f['error']}")
+            continue
         lines.append(f"  {'fwd, with ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
     if "settings" in ro:
         lines.append(f"  (settings: {ro['settings']})")
