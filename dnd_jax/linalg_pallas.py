@@ -40,8 +40,8 @@ and for each block R of rows and columns
 
 where A[R, :], A[:, R] and the update are products with the 0/1 selection matrices of R
 (full float32 ``dot``s: no dynamic indexing, and no reduction across the whole tile). For the
-body, 5 blocks: 80 pivots on a 16 × 16 block and 30 tile-sized products, against 75 pivots
-that each reduce the 128 × 128 tile twice.
+body, 5 blocks: 80 pivots on a 16 × 16 block and 30 products (20 of them over the whole
+tile), against 75 pivots that each reduce the 128 × 128 tile twice.
 """
 
 from __future__ import annotations
