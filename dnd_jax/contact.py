@@ -61,7 +61,7 @@ from dnd_jax import linalg
 from dnd_jax.boxqp import DEFAULT_ITERS, solve_box_qp
 from dnd_jax.precision import physics
 from dnd_jax.qp import solve_qp
-from dnd_jax.rotations import matvec3
+from dnd_jax.rotations import matmul3, matvec3
 
 ROOT_TRANS_COLS = slice(0, 3)
 N_TRAJ = 3  # q̇_trans
@@ -94,9 +94,7 @@ def world_velocity_rows(jac_site, R_cam):
     """A_j = [R_camᵀ (J_{v,j} − S), I₃] for each contact.  (nc, 3, nv), (3, 3) → (nc, 3, nv + 3)."""
     nc, _, nv = jac_site.shape
     S = jnp.zeros((3, nv), jac_site.dtype).at[:, ROOT_TRANS_COLS].set(jnp.eye(3, dtype=jac_site.dtype))
-    d = jac_site - S[None]
-    rel = sum(R_cam[k][None, :, None] * d[:, k:k + 1, :] for k in range(3))  # R_camᵀ (J_j − S), written out
-    # as in rotations.matmul3: a dot here would be a GPU kernel of its own
+    rel = matmul3(R_cam.T, jac_site - S[None])  # R_camᵀ (J_j − S)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=jac_site.dtype), (nc, 3, 3))
     return jnp.concatenate([rel, eye], axis=-1)
 
@@ -168,8 +166,8 @@ def shares_mass_solve(cfg: ContactQPConfig) -> bool:
 
 
 def _metric_inv_rows(A, M, nv, cfg: ContactQPConfig, Minv_AqT=None):
-    """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by the Cholesky factor of W_q, the
-    q̇_trans block (a multiple of I₃) by a division (module docstring)."""
+    """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by a solve with W_q (``Minv_AqT`` when
+    given), the q̇_trans block (a multiple of I₃) by a division (module docstring)."""
     A_q, A_t = A[:, :nv], A[:, nv:]  # (m, nv), (m, 3)
     m_tot = _total_mass(M, cfg)
     if m_tot is None:

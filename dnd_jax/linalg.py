@@ -27,8 +27,8 @@ tests/test_linalg.py checks values and gradients against JAX's own functions.
 
 ``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or (on a GPU in
 float32 by default, ``AUTO_KERNEL_ON_GPU``; ``kernel="pallas"``) by one Pallas kernel
-(``dnd_jax.linalg_pallas``, Gauss–Jordan on a register tile), whose reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves
-with the same kernel.
+(``dnd_jax.linalg_pallas``, Gauss–Jordan on a register tile), whose reverse mode
+(``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves with the same kernel.
 """
 
 from __future__ import annotations

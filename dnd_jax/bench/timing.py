@@ -419,13 +419,18 @@ def _backend_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> tuple[dict, di
     return settings, variants
 
 
+def _finite(tree) -> bool:
+    """Whether every array of ``tree`` is free of NaN and inf."""
+    return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
+
+
 def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
     """``measure``'s figures for an opt-in kernel, or ``{"error": …}`` where it fails to compile
     or run (an experimental kernel must not cost the rest of the run) or its motion is not
     finite (then its figures are dropped)."""
     try:
         fig, compiled = measure(fn, args, bcfg)
-        finite = all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(compiled(*args)))
+        finite = _finite(compiled(*args))
     except Exception as e:  # noqa: BLE001 — recorded, not hidden
         return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
     if not finite:
@@ -595,8 +600,7 @@ def bench_peers(bcfg: BenchConfig, mj_model, window, ours: dict, executables: di
             res["reference"][f"{bcfg.dtype}_vs_{bcfg.check_dtype}"] = _diff(o.q, o.q_trans, *ref["qp"])
             # A program whose motion is not finite is not the rollout being timed (a NaN QP stops
             # at once): the table says so above every figure.
-            res["reference"]["timed_motion_finite"] = bool(np.all(np.isfinite(np.asarray(o.q)))
-                                                           and np.all(np.isfinite(np.asarray(o.q_trans))))
+            res["reference"]["timed_motion_finite"] = _finite((o.q, o.q_trans))
 
     dyn = peers.CDynamics(mj_model)
     ours_t = {"qp": ours["batch1"]["fwd"]["median_ms"],
