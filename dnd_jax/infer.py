@@ -149,6 +149,14 @@ def _to_device(*arrays) -> tuple:
     return tuple(jax.device_put(arrays))
 
 
+@functools.lru_cache(maxsize=1)
+def _blank_state_on_device():
+    """The first window's placeholder carry, on the device like the carried states that follow
+    (the same jit cache entry for every window). Made once per process: its transfer cost
+    ≈ 0.3 ms per ``infer`` call on the H100's host (a profile), and device arrays are immutable."""
+    return jax.device_put(model_lib.blank_state())
+
+
 def _pad(x: np.ndarray, n: int) -> np.ndarray:
     if x.shape[0] == n:
         return x
@@ -215,9 +223,7 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
 
 def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Motion:
     """Roll ``run(slice, first, state) → (state, WindowOutputs)`` over the windows; → Motion."""
-    # On the device like the carried states that follow (the same jit cache entry for every
-    # window); a plain transfer, no device op.
-    state = jax.device_put(model_lib.blank_state())
+    state = _blank_state_on_device()
     outs = []
     it = range(-(-T // win))
     if progress:
