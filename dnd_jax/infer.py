@@ -5,7 +5,10 @@ is padded by repeating its last frame and the padding is dropped. The physical s
 q_trans, q̇_trans, R_cam) is carried from one window into the next, so the motion is
 continuous; the first window's state comes from ``model.estimate_initial_state`` inside the same
 compiled function (selected by a traced flag), so **one jit-compiled function does the whole
-per-window video-to-motion step** and is compiled once per input shape.
+video-to-motion step** of a chunk of windows (``model.forward_clip``: the networks on all the
+chunk's frames at once, the rollouts chained inside the call). A clip goes in chunks of
+``CLIP_CHUNKS`` windows (8, 4, 2, 1, largest first), so at most four shapes are compiled per
+config whatever the clip's length.
 
 Host-side preparation (OpenCV): reading the file, person crops by ``cv2.warpAffine`` with the
 backbone's ``crop_affine`` convention. Frontends: ``"backbone"`` (ours, trained on rendered
@@ -125,26 +128,44 @@ def make_crops(frames: np.ndarray, boxes3: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
+# Windows per compiled call: a clip's windows go in chunks of these sizes (largest first), so
+# at most len(CLIP_CHUNKS) shapes are ever compiled per config, and a long clip is a few
+# dispatches rather than one per window (``model.forward_clip``: the networks batched over a
+# chunk's frames, the rollouts chained inside the call).
+CLIP_CHUNKS = (8, 4, 2, 1)
+
+
+def clip_chunks(n_windows: int, sizes=None) -> list[tuple[int, int]]:
+    """(first window, windows) of each call, greedily largest first (``sizes``, default
+    ``CLIP_CHUNKS``, must end with 1): 11 → (0, 8), (8, 2), (10, 1)."""
+    out, w = [], 0
+    for s in CLIP_CHUNKS if sizes is None else sizes:
+        while n_windows - w >= s:
+            out.append((w, s))
+            w += s
+    return out
+
+
 @functools.lru_cache(maxsize=8)
-def _window_step(cfg: model_lib.ModelConfig):
-    """The jitted per-window step for one config (compiled once per input shape)."""
+def _clip_step(cfg: model_lib.ModelConfig):
+    """The jitted step on a chunk of windows for one config (compiled once per chunk size)."""
 
     def step(params, crops, boxes, K, state, first):
-        return model_lib.forward_window(params, cfg, crops, boxes, K, state, first=first)
+        return model_lib.forward_clip(params, cfg, crops, boxes, K, state, first=first)
 
     return jax.jit(step)
 
 
 @functools.lru_cache(maxsize=8)
-def _window_step_motion(cfg: model_lib.ModelConfig):
+def _clip_step_motion(cfg: model_lib.ModelConfig):
     def step(params, q_kin, betas, state, first):
-        return model_lib.forward_motion(params, cfg, q_kin, betas, state, first=first)
+        return model_lib.forward_motion_clip(params, cfg, q_kin, betas, state, first=first)
 
     return jax.jit(step)
 
 
 def _to_device(*arrays) -> tuple:
-    """A window's host (NumPy) arguments as device arrays, in one batched transfer issued before
+    """A call's host (NumPy) arguments as device arrays, in one batched transfer issued before
     the jitted step is called (rather than one transfer per NumPy argument inside the call)."""
     return tuple(jax.device_put(arrays))
 
@@ -157,10 +178,13 @@ def _blank_state_on_device():
     return jax.device_put(model_lib.blank_state())
 
 
-def _pad(x: np.ndarray, n: int) -> np.ndarray:
-    if x.shape[0] == n:
-        return x
-    return np.concatenate([x, np.repeat(x[-1:], n - x.shape[0], axis=0)], axis=0)
+def _windows(x: np.ndarray, w0: int, n: int, win: int) -> np.ndarray:
+    """Frames of windows w0 … w0 + n − 1 as (n, win, ...), the clip's end padded by repeating
+    its last frame."""
+    x = x[w0 * win:(w0 + n) * win]
+    if x.shape[0] < n * win:
+        x = np.concatenate([x, np.repeat(x[-1:], n * win - x.shape[0], axis=0)], axis=0)
+    return x.reshape((n, win) + x.shape[1:])
 
 
 def infer(video, params=None, *, fps: float | None = None, boxes=None, config: model_lib.ModelConfig | None = None,
@@ -200,43 +224,51 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         valid = np.asarray(est.valid, bool)[model_rate_frames(T, fps, model_fps)]
         betas = np.asarray(est.betas, np.float32)
         T = q_kin_all.shape[0]
-        step = _window_step_motion(config)
+        step = _clip_step_motion(config)
     else:
         idx = model_rate_frames(T, fps, model_fps)
         crops_all = make_crops(frames[idx], boxes3[idx], config.crop_size)
         T = len(idx)
         valid = np.ones(T, bool)
-        step = _window_step(config)
+        step = _clip_step(config)
 
     if frontend == "mediapipe":
-        def run(sl, first, state):
-            q_w, betas_w, first_w = _to_device(_pad(q_kin_all[sl], win), betas, first)
+        def run(w0, n, first, state):
+            q_w, betas_w, first_w = _to_device(_windows(q_kin_all, w0, n, win), np.tile(betas, (n, 1)), first)
             return step(params, q_w, betas_w, state, first_w)
     else:
         boxes32, K32 = boxes3.astype(np.float32), K.astype(np.float32)
 
-        def run(sl, first, state):
-            crops_w, boxes_w, K_w, first_w = _to_device(_pad(crops_all[sl], win), _pad(boxes32[sl], win), K32, first)
+        def run(w0, n, first, state):
+            crops_w, boxes_w, K_w, first_w = _to_device(_windows(crops_all, w0, n, win),
+                                                        _windows(boxes32, w0, n, win), K32, first)
             return step(params, crops_w, boxes_w, K_w, state, first_w)
     return _run_windows(run, T, win, valid, model_fps, progress)
 
 
 def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Motion:
-    """Roll ``run(slice, first, state) → (state, WindowOutputs)`` over the windows; → Motion."""
+    """Roll ``run(first window, windows, first, state) → (state, WindowOutputs (n, win, ...))``
+    over the clip's windows in ``clip_chunks``; → Motion."""
     state = _blank_state_on_device()
     outs = []
-    it = range(-(-T // win))
+    n_windows = -(-T // win)
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(it, desc="windows", unit="win")
-    for w in it:
-        state, out = run(slice(w * win, min((w + 1) * win, T)), np.asarray(w == 0), state)
-        outs.append(out)  # left on the device: the windows are dispatched without waiting
-    # One transfer of every window's outputs (27 arrays each), not one blocking copy per array:
+        bar = tqdm(total=n_windows, desc="windows", unit="win")
+    for w0, n in clip_chunks(n_windows):
+        state, out = run(w0, n, np.asarray(w0 == 0), state)
+        outs.append(out)  # left on the device: the calls are dispatched without waiting
+        if bar is not None:
+            bar.update(n)
+    if bar is not None:
+        bar.close()
+    # One transfer of every call's outputs (27 arrays each), not one blocking copy per array:
     # on a GPU each of those is a synchronisation.
     outs = jax.device_get(outs)
-    cat = lambda f: np.concatenate([f(o) for o in outs], axis=0)[:T]  # noqa: E731
+    # (n, win, ...) per call → frames (T, ...); the padding at the clip's end dropped.
+    cat = lambda f: np.concatenate([f(o).reshape((-1,) + f(o).shape[2:]) for o in outs], axis=0)[:T]  # noqa: E731
     r = lambda name: cat(lambda o: getattr(o.rollout, name))  # noqa: E731
     g = cat(lambda o: o.g)
     return Motion(
@@ -245,7 +277,7 @@ def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Mo
         contact_weight=r("contact_weight"), contact_force=r("contact_force"),
         contact_force_world=r("contact_force_world"), contact_pos_world=r("contact_pos_world"),
         torque=r("torque"), gravity_cam=9.81 * g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9),
-        betas=np.mean([o.betas for o in outs], axis=0), valid=np.asarray(valid, bool), fps=float(fps))
+        betas=np.concatenate([o.betas for o in outs]).mean(axis=0), valid=np.asarray(valid, bool), fps=float(fps))
 
 
 def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_lib.ModelConfig | None = None,
@@ -272,11 +304,11 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
         from dnd_jax.data.motion import resample_q
 
         q_kin = np.asarray(resample_q(q_kin, fps, model_fps), np.float32)
-    step = _window_step_motion(config)
+    step = _clip_step_motion(config)
     win = config.window
     T = q_kin.shape[0]
 
-    def run(sl, first, state):
-        q_w, betas_w, first_w = _to_device(_pad(q_kin[sl], win), betas, first)
+    def run(w0, n, first, state):
+        q_w, betas_w, first_w = _to_device(_windows(q_kin, w0, n, win), np.tile(betas, (n, 1)), first)
         return step(params, q_w, betas_w, state, first_w)
     return _run_windows(run, T, win, np.ones(T, bool), model_fps, progress)

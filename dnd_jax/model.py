@@ -196,24 +196,57 @@ def estimate_initial_state(body, q_kin, g_cam0, fps: float) -> rollout.RolloutSt
     return rollout.initial_state(q0, qd0, trans0, R0)
 
 
+def _motion_inputs(params, cfg: ModelConfig, q_kin, betas):
+    """One window's body and the networks' rollout inputs.  → (Body, RolloutInputs, p, g, eta)"""
+    body = body_lib.from_betas(betas, dtype=q_kin.dtype)
+    inputs, p, g, eta = rollout_inputs(params, cfg, q_kin, body.total_mass)
+    return body, inputs, p, g, eta
+
+
+def _start_state(body, cfg: ModelConfig, q_kin, g, state, first):
+    """``state``, or (where the traced ``first`` is True) ``estimate_initial_state``."""
+    if first is None:
+        return state
+    est = estimate_initial_state(body, q_kin, forces.normalize_gravity(g[0]), cfg.rollout.fps)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), est, state)
+
+
+def _motion_outputs(body, out, q_kin, betas, p, g, eta) -> WindowOutputs:
+    """A motion-only window's outputs (``joints_kin`` by FK of q_kin, no backbone fields)."""
+    T = q_kin.shape[0]
+    joints_kin = jax.vmap(lambda q: dynamics.joint_positions(body, q))(q_kin)
+    zeros = jnp.zeros((T, C.N_JOINTS, 3), q_kin.dtype)
+    return WindowOutputs(rollout=out, q_kin=q_kin, joints_kin=joints_kin, betas=betas, p=p,
+                         g=g, eta=eta, uvd=zeros, cam=jnp.zeros((T, 3), q_kin.dtype))
+
+
 def forward_motion(params, cfg: ModelConfig, q_kin, betas, state, key=None, *, train: bool = False,
                    first=None):
     """Motion-only mode: q_kin (T, 75) camera frame and betas (10,) from any estimator → the window.
 
     ``state`` is the carried ``RolloutState``; ``first`` (a traced bool) replaces it by
     ``estimate_initial_state`` (the first window of a clip). Returns (final state, WindowOutputs)."""
-    body = body_lib.from_betas(betas, dtype=q_kin.dtype)
-    inputs, p, g, eta = rollout_inputs(params, cfg, q_kin, body.total_mass)
-    if first is not None:
-        est = estimate_initial_state(body, q_kin, forces.normalize_gravity(g[0]), cfg.rollout.fps)
-        state = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), est, state)
+    body, inputs, p, g, eta = _motion_inputs(params, cfg, q_kin, betas)
+    state = _start_state(body, cfg, q_kin, g, state, first)
     rc = rollout_config(cfg, train)
     final, out = rollout.rollout(body, inputs, state, rc, key=key if rc.contact_mode == "gumbel" else None)
-    T = q_kin.shape[0]
-    joints_kin = jax.vmap(lambda q: dynamics.joint_positions(body, q))(q_kin)
-    zeros = jnp.zeros((T, C.N_JOINTS, 3), q_kin.dtype)
-    return final, WindowOutputs(rollout=out, q_kin=q_kin, joints_kin=joints_kin, betas=betas, p=p,
-                                g=g, eta=eta, uvd=zeros, cam=jnp.zeros((T, 3), q_kin.dtype))
+    return final, _motion_outputs(body, out, q_kin, betas, p, g, eta)
+
+
+def forward_motion_clip(params, cfg: ModelConfig, q_kin, betas, state, *, first=None):
+    """``forward_motion`` (inference) on n consecutive windows in one call.
+
+    q_kin (n, T, 75), betas (n, 10). The networks need no physical state, so they run on all n
+    windows at once (``vmap``); only the rollouts are chained, by a ``lax.scan`` over the windows
+    (each starts from the last one's final state; ``first`` applies to window 0). The same motion
+    as n calls of ``forward_motion``, in one dispatch. Returns (final state, WindowOutputs with a
+    leading window axis: (n, T, ...), betas (n, 10))."""
+    body, inputs, p, g, eta = jax.vmap(lambda q, b: _motion_inputs(params, cfg, q, b))(q_kin, betas)
+    body0 = jax.tree_util.tree_map(lambda a: a[0], body)
+    state = _start_state(body0, cfg, q_kin[0], g[0], state, first)
+    rc = rollout_config(cfg, False)
+    final, out = jax.lax.scan(lambda st, xs: rollout.rollout(xs[0], xs[1], st, rc), state, (body, inputs))
+    return final, jax.vmap(_motion_outputs)(body, out, q_kin, betas, p, g, eta)
 
 
 def forward_window(params, cfg: ModelConfig, crops, boxes, K, state, key=None, *, train: bool = False,
@@ -225,6 +258,30 @@ def forward_window(params, cfg: ModelConfig, crops, boxes, K, state, key=None, *
     q_kin = jnp.asarray(q_kin, dtype)
     betas = jnp.asarray(betas, dtype)
     final, out = forward_motion(params, cfg, q_kin, betas, state, key, train=train, first=first)
+    return final, out.replace(joints_kin=jnp.asarray(joints, dtype), uvd=uvd, cam=cam)
+
+
+# How ``forward_clip`` runs the backbone over a chunk's windows, per backend: "vmap" (all n·T
+# crops as one batch: a GPU's parallelism) or "map" (window after window, ``lax.map``: on the
+# 2-core CPU a batch of 128 crops costs 10.4 ms per 16 frames against 6.0 ms in batches of 16,
+# benchmarks/NOTES.md).
+BACKBONE_OVER_WINDOWS = {"gpu": "vmap", "cpu": "map"}
+
+
+def forward_clip(params, cfg: ModelConfig, crops, boxes, K, state, *, first=None, dtype=jnp.float32):
+    """``forward_window`` (inference) on n consecutive windows in one call: the backbone on the
+    chunk's windows (``BACKBONE_OVER_WINDOWS``), the dynamics networks on all n windows at once,
+    the rollouts chained (``forward_motion_clip``).
+
+    crops (n, T, S, S, 3) uint8, boxes (n, T, 3), K (3, 3). Returns (final state, WindowOutputs
+    with a leading window axis)."""
+    kin = lambda cb: kinematics(params, cfg, cb[0], cb[1], K)  # noqa: E731
+    if BACKBONE_OVER_WINDOWS.get(jax.default_backend(), "vmap") == "map":
+        q_kin, betas, joints, uvd, cam = jax.lax.map(kin, (crops, boxes))
+    else:
+        q_kin, betas, joints, uvd, cam = jax.vmap(kin)((crops, boxes))
+    final, out = forward_motion_clip(params, cfg, jnp.asarray(q_kin, dtype), jnp.asarray(betas, dtype), state,
+                                     first=first)
     return final, out.replace(joints_kin=jnp.asarray(joints, dtype), uvd=uvd, cam=cam)
 
 

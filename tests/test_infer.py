@@ -2,6 +2,7 @@
 windows, determinism, ablation configs, input checks. Small config, float32 (as users run it)."""
 
 import functools
+import importlib
 from pathlib import Path
 
 import jax
@@ -11,10 +12,11 @@ import pytest
 
 import dnd_jax
 from dnd_jax import model as model_lib
-from dnd_jax.infer import _window_step
+from dnd_jax.infer import _clip_step, clip_chunks
 
 SAMPLE = Path(__file__).resolve().parent.parent / "dnd_jax" / "assets" / "sample"
 CFG = model_lib.ModelConfig.small()
+infer_mod = importlib.import_module("dnd_jax.infer")  # the module (dnd_jax.infer is the function)
 
 
 @functools.lru_cache(maxsize=None)
@@ -58,13 +60,28 @@ def test_outputs_shapes_dtypes_finite(motion, clip):
 
 def test_second_call_does_not_recompile(clip, motion):
     frames, fps, K = clip
-    step = _window_step(CFG)
+    step = _clip_step(CFG)
     before = step._cache_size()
     with jax.enable_x64(False):
         again = dnd_jax.infer(frames, _params(), fps=fps, config=CFG, K=K)
-    assert step._cache_size() == before == 1
+    n_windows = -(-motion.q.shape[0] // CFG.window)
+    assert step._cache_size() == before == len({n for _, n in clip_chunks(n_windows)})  # one per chunk size
     # Same inputs, same parameters → the same motion (inference is deterministic: hard contacts).
     np.testing.assert_array_equal(np.asarray(again.q), np.asarray(motion.q))
+
+
+def test_chunks_of_windows_give_the_motion_of_one_call_per_window(clip, motion, monkeypatch):
+    """``forward_clip`` on a chunk (the networks batched, the rollouts chained in one call) is
+    the motion of one call per window, each from the last one's final state."""
+    frames, fps, K = clip
+    assert [n for _, n in clip_chunks(-(-motion.q.shape[0] // CFG.window))] != [1] * 3  # a real chunk
+    monkeypatch.setattr(infer_mod, "CLIP_CHUNKS", (1,))
+    with jax.enable_x64(False):
+        single = dnd_jax.infer(frames, _params(), fps=fps, config=CFG, K=K)
+    for name in ("q", "trans_world", "contact_force", "torque", "joints_cam"):
+        a, b = np.asarray(getattr(single, name)), np.asarray(getattr(motion, name))
+        np.testing.assert_allclose(a, b, atol=1e-4 * max(1.0, np.abs(b).max()), err_msg=name)
+    np.testing.assert_allclose(single.betas, motion.betas, atol=1e-6)
 
 
 def test_windows_join_without_a_jump(motion):
