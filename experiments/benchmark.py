@@ -48,6 +48,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--budget-s", type=float, default=None, help=f"seconds per figure at most ({d.budget_s})")
     p.add_argument("--peers", type=_names, default=None, help=f"subset of {','.join(timing.PEER_NAMES)}")
     p.add_argument("--no-model", action="store_true", help="skip the networks and infer")
+    p.add_argument("--no-rollout", action="store_true", help="skip the rollout, its parts and the peers "
+                   "(the networks and infer only)")
     p.add_argument("--no-grad", action="store_true", help="skip fwd+bwd of the rollout")
     p.add_argument("--no-model-grad", action="store_true", help="skip fwd+bwd of the whole model window")
     p.add_argument("--quick", action="store_true", help="tiny run for tests (T = 4, batch 1 and 2, float64)")
@@ -66,6 +68,8 @@ def bench_config(args: argparse.Namespace) -> timing.BenchConfig:
                                      budget_s=args.budget_s, peers=args.peers).items() if v is not None}
     if args.no_model:
         changes["model"] = False
+    if args.no_rollout:
+        changes["rollout"] = False
     if args.no_grad:
         changes["grad"] = False
     if args.no_model_grad:

@@ -221,3 +221,13 @@ def test_bad_config_raises():
         mj = timing.template_mj_model()
         inputs, init = timing.stance_window(mj, 3)
         peers.mujoco_c_rollout(mj, inputs, init, timing.BenchConfig().rollout_config().replace(contact_mode="gumbel"))
+
+
+def test_sections_can_be_left_out():
+    """``--no-rollout --no-model``: each left-out section says so in the JSON and the table."""
+    res = timing.run(timing.BenchConfig.quick().replace(rollout=False, model=False), log=lambda s: None)
+    assert res["rollout"] == res["peers"] == {"skipped": "not requested (rollout=False)"}
+    assert "skipped" in res["model"]
+    table = timing.format_table(res)
+    assert "rollout and peers: not requested" in table and "not requested (model=False)" in table
+    json.dumps(res)

@@ -75,6 +75,7 @@ class BenchConfig:
     peers: tuple = PEER_NAMES         # which peers to run
     peer_repeats: int = 10            # timed windows per peer, at most (same budget rule)
     model: bool = True                # time the networks and infer (guarded: may be skipped)
+    rollout: bool = True              # time the rollout, its parts and the peers (False: the model only)
     breakdown: bool = True            # time one step's parts apart (dynamics quantities, the QP)
     model_grad: bool = True           # fwd+bwd of the whole model window (its compile is the slowest)
     grad: bool = True                 # fwd+bwd of the rollout (batch 1 and grad_batch_sizes)
@@ -905,19 +906,22 @@ def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
     mj_model = template_mj_model()
     log(f"workload: stance window, T = {bcfg.T}")
     window = stance_window(mj_model, bcfg.T, bcfg.fps, bcfg.seed)
-    log("one-step cost (XLA estimate)")
-    result["one_step_cost"] = one_step_cost(bcfg)
-    log(f"our rollout ({bcfg.dtype}): batch 1 and batched, fwd and fwd+bwd")
-    result["rollout"], executables = bench_rollout(
-        bcfg, mj_model, window, save=lambda part: save({**result, "rollout": part}))
-    save(result)
-    if bcfg.breakdown:
-        log("one step's parts: dynamics quantities, the contact QP")
-        result["rollout"]["step_parts"] = bench_step_parts(bcfg, window)
+    if bcfg.rollout:
+        log("one-step cost (XLA estimate)")
+        result["one_step_cost"] = one_step_cost(bcfg)
+        log(f"our rollout ({bcfg.dtype}): batch 1 and batched, fwd and fwd+bwd")
+        result["rollout"], executables = bench_rollout(
+            bcfg, mj_model, window, save=lambda part: save({**result, "rollout": part}))
         save(result)
-    log(f"peers {bcfg.peers}: checks ({bcfg.check_dtype}) and timing")
-    result["peers"] = bench_peers(bcfg, mj_model, window, result["rollout"], executables)
-    save(result)
+        if bcfg.breakdown:
+            log("one step's parts: dynamics quantities, the contact QP")
+            result["rollout"]["step_parts"] = bench_step_parts(bcfg, window)
+            save(result)
+        log(f"peers {bcfg.peers}: checks ({bcfg.check_dtype}) and timing")
+        result["peers"] = bench_peers(bcfg, mj_model, window, result["rollout"], executables)
+        save(result)
+    else:
+        result["rollout"] = result["peers"] = {"skipped": "not requested (rollout=False)"}
     if bcfg.model:
         log(f"networks ({bcfg.config} config) and infer")
         result["model"] = bench_model(bcfg)
@@ -947,9 +951,12 @@ def format_table(res: dict) -> str:
     """A short text summary of ``run``'s result."""
     env = res["environment"]
     ro = res["rollout"]
-    lines = [f"dnd_jax benchmark — {env['device']} ({env['host_cpu_count']} host CPUs), jax {env['jax']}, "
-             f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {ro['dtype']}, T = {ro['T']}, {env['date']}",
-             "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s} {'host ms':>9s}"]
+    head = (f"dnd_jax benchmark — {env['device']} ({env['host_cpu_count']} host CPUs), jax {env['jax']}, "
+            f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {res['config']['dtype']}, T = {res['config']['T']}, "
+            f"{env['date']}")
+    if "skipped" in ro:
+        return "\n".join([head, "", f"rollout and peers: {ro['skipped']}", _format_model(res)])
+    lines = [head, "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s} {'host ms':>9s}"]
     if res.get("peers", {}).get("reference", {}).get("timed_motion_finite") is False:
         lines[1:1] = ["", f"WARNING: the timed {ro['dtype']} rollout's motion is not finite (NaN or inf): "
                       "these figures are not of a working program"]
@@ -1008,8 +1015,14 @@ def format_table(res: dict) -> str:
     if floor:
         lines.append(f"  {'(MuJoCo mj_step × T in C)':24s} {'':6s} {'':9s} {'':7s} {floor['per_window']['median_ms']:10.3f}"
                      "   (not our physics: the floor under a per-step C loop)")
+    lines.append(_format_model(res))
+    return "\n".join(lines)
+
+
+def _format_model(res: dict) -> str:
+    """The networks' and ``infer``'s part of ``format_table``."""
     model = res.get("model", {})
-    lines += ["", f"networks ({model.get('config', '—')} config)"]
+    lines = ["", f"networks ({model.get('config', '—')} config)"]
     if "skipped" in model:
         lines.append(f"  {model['skipped']}")
     else:
