@@ -95,9 +95,9 @@ def twist_rotation(axis, cos_sin):
 # M = Hᵀ = Σ_k ô_k p̂_kᵀ, the rotation maximising tr(Rᵀ H) is the unit quaternion q maximising
 # qᵀ N q, N the traceless symmetric 4 × 4 matrix below: N's top eigenvector. Why not
 # ``jnp.linalg.svd`` (or ``eigh``): on a GPU each is a cuSOLVER call (with an LU for the
-# determinant) that XLA cannot put in its CUDA graphs, so the window's graph is cut four times
-# per window for two batches of 3 × 3 problems; cyclic Jacobi on the 4 × 4 N is ≈ 40 elementwise
-# rotations that fuse into the surrounding kernels. Checked against scipy's Kabsch
+# determinant), which XLA keeps out of its CUDA graphs as it did Eq. 9's cuSOLVER solve
+# (benchmarks/NOTES.md) — four such calls per window for two batches of 3 × 3 problems; cyclic
+# Jacobi on the 4 × 4 N is 36 elementwise rotations that fuse with the surrounding ops. Checked against scipy's Kabsch
 # (``Rotation.align_vectors``) in tests/test_ik.py.
 _JACOBI_SWEEPS = 6  # cyclic sweeps of the 6 pivots: quadratic convergence, float64 round-off by 5
 _JACOBI_PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
@@ -128,7 +128,7 @@ def _top_eigenvector_sym4(A):
             t = jnp.where(live, jnp.where(tau >= 0, 1.0, -1.0) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau)), 0.0)
             c = 1.0 / jnp.sqrt(1.0 + t * t)
             s = t * c
-            # A ← Jᵀ A J with J the rotation by (c, s) in the (p, r) plane; column r of V ← ...
+            # A ← Jᵀ A J and V ← V J, J the rotation by (c, s) in the (p, r) plane (A_pr → 0).
             app, arr = A[p][p] - t * apq, A[r][r] + t * apq
             for k in range(4):
                 if k not in (p, r):
