@@ -231,3 +231,23 @@ def test_sections_can_be_left_out():
     table = timing.format_table(res)
     assert "rollout and peers: not requested" in table and "not requested (model=False)" in table
     json.dumps(res)
+
+
+def test_a_run_cut_short_keeps_its_finished_model_stages(monkeypatch):
+    """The model section is checkpointed stage by stage (a GPU command that hits its time limit
+    in ``infer`` still leaves the backbone's, DyNet's and the window's figures in the JSON)."""
+    class Cut(Exception):
+        pass
+
+    def window_then_cut(bcfg, save):
+        save({"batch1": "window figures"})
+        raise Cut
+
+    monkeypatch.setattr(timing, "_bench_full_model", window_then_cut)
+    saved = []
+    with pytest.raises(Cut):
+        timing.run(timing.BenchConfig.quick().replace(rollout=False), log=lambda s: None,
+                   checkpoint=lambda r: saved.append(json.loads(json.dumps(r))))
+    last = saved[-1]["model"]
+    assert "median_ms" in last["backbone"]["batch1"]["fwd"] and "median_ms" in last["dynet_pd"]["batch1"]["fwd"]
+    assert last["forward_window"] == {"batch1": "window figures"}

@@ -715,9 +715,10 @@ def _missing(*modules) -> str | None:
 # Networks and infer
 
 
-def bench_model(bcfg: BenchConfig) -> dict:
+def bench_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda part: None) -> dict:
     """The backbone, DyNet + PD controller (``dnd_jax.nets``) and, once ``dnd_jax.model`` /
-    ``dnd_jax.infer`` exist, the whole window and ``infer``; each skipped with its reason."""
+    ``dnd_jax.infer`` exist, the whole window and ``infer``; each skipped with its reason.
+    ``save(part)`` is called with what is done after each stage (a run cut short keeps them)."""
     res: dict = {"config": bcfg.config}
     try:
         from dnd_jax import nets
@@ -745,6 +746,7 @@ def bench_model(bcfg: BenchConfig) -> dict:
         res["backbone"] = _stage(backbone, backbone_loss, p_bb, crops, bcfg,
                                  lambda b: jnp.asarray(rng.integers(0, 256, size=(b, T, S, S, 3)), jnp.uint8))
         res["backbone"]["params"] = _count(p_bb)
+        save(res)
 
         window, _ = stance_window(template_mj_model(), T, bcfg.fps, bcfg.seed)
         q_kin = jnp.asarray(window.q_kin, dtype)
@@ -764,7 +766,9 @@ def bench_model(bcfg: BenchConfig) -> dict:
         res["dynet_pd"] = _stage(dynet_pd, dynet_pd_loss, (p_dyn, p_pd), q_kin, bcfg,
                                  lambda b: jnp.asarray(np.repeat(np.asarray(q_kin)[None], b, 0), dtype))
         res["dynet_pd"]["params"] = _count((p_dyn, p_pd))
-    res["forward_window"], res["infer"] = _bench_full_model(bcfg)
+        save(res)
+    res["forward_window"], res["infer"] = _bench_full_model(
+        bcfg, save=lambda fw: save({**res, "forward_window": fw}))
     return res
 
 
@@ -785,7 +789,7 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
 INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
 
 
-def _bench_full_model(bcfg: BenchConfig) -> tuple[dict, dict]:
+def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda fw: None) -> tuple[dict, dict]:
     """``dnd_jax.model.forward_window`` (crops → backbone → nets → rollout, the first window's
     state estimate included) at batch 1 and batched, fwd and (``model_grad``) fwd+bwd in its
     training mode, and ``dnd_jax.infer`` end to end on a one-window video and on an
@@ -831,6 +835,7 @@ def _bench_full_model(bcfg: BenchConfig) -> tuple[dict, dict]:
             lambda b: (params, tile(crops, b), tile(boxes, b), jax.tree_util.tree_map(lambda x: tile(x, b), state)),
             bcfg.model_batch_sizes, bcfg, T, batch1=fwd1)}
         fw["params"] = M.count_params(params)
+        save(fw)
 
         video = np.asarray(rng.integers(0, 256, size=(T, H, W, 3)), np.uint8)
         p32 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), params)  # infer runs float32
@@ -924,7 +929,7 @@ def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
         result["rollout"] = result["peers"] = {"skipped": "not requested (rollout=False)"}
     if bcfg.model:
         log(f"networks ({bcfg.config} config) and infer")
-        result["model"] = bench_model(bcfg)
+        result["model"] = bench_model(bcfg, save=lambda part: save({**result, "model": part}))
     else:
         result["model"] = {"skipped": "not requested (model=False)"}
     peak = peak_device_memory()
