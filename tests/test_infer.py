@@ -84,6 +84,26 @@ def test_chunks_of_windows_give_the_motion_of_one_call_per_window(clip, motion, 
     np.testing.assert_allclose(single.betas, motion.betas, atol=1e-6)
 
 
+
+def test_forward_motion_clip_equals_chained_forward_motion():
+    """``model.forward_motion_clip`` on 3 windows = three ``model.forward_motion`` calls, each
+    from the last one's final state (the first from the state estimate)."""
+    gt = np.load(SAMPLE / "walk_sample_gt.npz")
+    win = CFG.window
+    with jax.enable_x64(False):
+        q = jnp.asarray(gt["q_cam"][:3 * win], jnp.float32).reshape(3, win, -1)
+        betas = jnp.asarray(gt["betas"], jnp.float32)
+        params, state, first = _params(), model_lib.blank_state(), jnp.asarray(True)
+        _, clip_out = jax.jit(lambda q, b: model_lib.forward_motion_clip(
+            params, CFG, q, b, state, first=first))(q, jnp.tile(betas, (3, 1)))
+        one = jax.jit(lambda q, st, f: model_lib.forward_motion(params, CFG, q, betas, st, first=f))
+        st = state
+        for w in range(3):
+            st, out = one(q[w], st, jnp.asarray(w == 0))
+            for name in ("q", "q_trans", "contact_force", "torque"):
+                a, b = np.asarray(getattr(clip_out.rollout, name)[w]), np.asarray(getattr(out.rollout, name))
+                np.testing.assert_allclose(a, b, atol=1e-4 * max(1.0, np.abs(b).max()), err_msg=f"{name}, window {w}")
+
 def test_windows_join_without_a_jump(motion):
     """At each window boundary the frame-to-frame change is no larger than inside the windows."""
     q, tr = np.asarray(motion.q), np.asarray(motion.trans_world)
