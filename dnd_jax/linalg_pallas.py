@@ -29,8 +29,8 @@ route's three calls also split XLA's CUDA graphs, so the host enqueues the windo
 of the time. Batched it is 2× slower than the library, so "auto" takes it on a GPU only up to
 ``linalg.KERNEL_MAX_BATCH`` systems (``linalg.AUTO_KERNEL_ON_GPU``).
 
-``solve_blocked`` (opt-in: ``linalg.spd_solve(kernel="pallas_blocked")``, not yet run on a
-GPU) is the same elimination by ``BLOCK`` × ``BLOCK`` pivot blocks, to cut the sequential
+``solve_blocked`` (opt-in: ``linalg.spd_solve(kernel="pallas_blocked")``; slower on the H100,
+6.04 against 4.09 ms per window in one run, benchmarks/NOTES.md) is the same elimination by ``BLOCK`` × ``BLOCK`` pivot blocks, to cut the sequential
 reductions that bound the kernel above. M is padded to n_p = ⌈n / BLOCK⌉ · BLOCK with the
 identity (the padded system is still positive definite and the padded unknowns stay zero),
 and for each block R of rows and columns

@@ -908,10 +908,10 @@ def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
     writes the JSON each time, so a long run that dies keeps its finished sections)."""
     result: dict = {"environment": environment(), "config": dataclasses.asdict(bcfg)}
     save = checkpoint or (lambda r: None)
-    mj_model = template_mj_model()
-    log(f"workload: stance window, T = {bcfg.T}")
-    window = stance_window(mj_model, bcfg.T, bcfg.fps, bcfg.seed)
     if bcfg.rollout:
+        mj_model = template_mj_model()
+        log(f"workload: stance window, T = {bcfg.T}")
+        window = stance_window(mj_model, bcfg.T, bcfg.fps, bcfg.seed)
         log("one-step cost (XLA estimate)")
         result["one_step_cost"] = one_step_cost(bcfg)
         log(f"our rollout ({bcfg.dtype}): batch 1 and batched, fwd and fwd+bwd")
