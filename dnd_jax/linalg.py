@@ -41,7 +41,8 @@ from jax.scipy.linalg import solve_triangular
 
 __all__ = ["SOLVE_KERNELS", "cho_solve", "cholesky", "resolve_solve_kernel", "spd_solve"]
 
-SOLVE_KERNELS = ("auto", "xla", "pallas", "interpret", "pallas_blocked", "interpret_blocked")
+SOLVE_KERNELS = ("auto", "xla", "pallas", "interpret", "pallas_blocked", "interpret_blocked", "pallas_sweep",
+                 "interpret_sweep")
 
 
 def _sequential() -> bool:
@@ -156,8 +157,9 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     fits its tile (one launch instead of a cuSOLVER factorisation and two cuBLAS solves,
     ``dnd_jax.linalg_pallas``), else the Cholesky route (``"xla"``); ``"pallas"`` asks for the
     kernel whatever the dtype (it needs a GPU); ``"interpret"`` runs the kernel's program
-    through Pallas's interpreter (tests); ``"pallas_blocked"`` / ``"interpret_blocked"`` the same
-    for the blocked elimination (``linalg_pallas.solve_blocked``, opt-in)."""
+    through Pallas's interpreter (tests); ``"pallas_blocked"`` / ``"interpret_blocked"`` and
+    ``"pallas_sweep"`` / ``"interpret_sweep"`` the same for the blocked elimination and the
+    symmetric sweep (``linalg_pallas.solve_blocked``, ``solve_sweep``; opt-in)."""
     if kernel not in SOLVE_KERNELS:
         raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
     from dnd_jax.linalg_pallas import TILE, fits, fits_blocked
@@ -167,7 +169,7 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
         return "pallas" if AUTO_KERNEL_ON_GPU and gpu32 and fits(n, k) else "xla"
     if kernel.endswith("_blocked") and not fits_blocked(n, k):
         raise ValueError(f"B: kernel {kernel!r} needs ⌈n / 16⌉ · 16 + k ≤ {TILE}, got n = {n}, k = {k}")
-    if kernel in ("pallas", "interpret") and not fits(n, k):
+    if kernel in ("pallas", "interpret", "pallas_sweep", "interpret_sweep") and not fits(n, k):
         raise ValueError(f"B: kernel {kernel!r} needs n + k ≤ {TILE}, got n = {n}, k = {k}")
     return kernel
 
@@ -182,9 +184,9 @@ KERNEL_MAX_BATCH: int | None = 256
 
 def _kernel_call(route: str, M, B):
     """One kernel solve; route: one of SOLVE_KERNELS' kernel routes."""
-    from dnd_jax.linalg_pallas import solve, solve_blocked
+    from dnd_jax.linalg_pallas import solve, solve_blocked, solve_sweep
 
-    fn = solve_blocked if route.endswith("_blocked") else solve
+    fn = {"blocked": solve_blocked, "sweep": solve_sweep}.get(route.rpartition("_")[2], solve)
     return fn(_sym(M), B, interpret=route.startswith("interpret"))
 
 

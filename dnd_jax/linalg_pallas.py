@@ -42,6 +42,21 @@ where A[R, :], A[:, R] and the update are products with the 0/1 selection matric
 (full float32 ``dot``s: no dynamic indexing, and no reduction across the whole tile). For the
 body, 5 blocks: 80 pivots on a 16 × 16 block and 30 products (20 of them over the whole
 tile), against 75 pivots that each reduce the 128 × 128 tile twice.
+
+``solve_sweep`` (opt-in: ``linalg.spd_solve(kernel="pallas_sweep")``) is the same elimination
+written for the symmetry of M, to halve what each pivot reads and update the tile by a single
+product per element. The tile holds the bordered symmetric matrix S = [[M, B], [Bᵀ, 0]]
+(n + k ≤ P), and each pivot k is Goodnight's sweep (1979) with its swept diagonal left stale:
+
+    c ← S[k, :],   g ← (c − e_k) / √c_k,   S ← S − g gᵀ,
+
+which gives S[i, j] − c_i c_j / c_k off row and column k, c_i / c_k on them, and leaves S
+symmetric exactly (g_i g_j = g_j g_i), so row k is also column k and one masked sum serves
+both. After pivots 0 … n−1, S[:n, n:] = M⁻¹ B. (The full sweep would also set S[k, k] to
+−1 / c_k, a correction of −2 at (k, k) that no later pivot reads: S[:n, :n] ends as −M⁻¹ but
+for its diagonal, which is not used.) The pivots c_k are Gaussian elimination's, positive for
+a positive definite M. Per pivot and element: one multiply-add for the row, one for the
+update, against the Gauss–Jordan kernel's two masked sums, a select and a multiply-add.
 """
 
 from __future__ import annotations
@@ -161,6 +176,33 @@ def solve_blocked(M, B, *, interpret: bool = False, num_warps: int = NUM_WARPS):
                        out_shape=jax.ShapeDtypeStruct(A.shape, A.dtype), interpret=interpret,
                        **_compiler_params(interpret, num_warps))(A)
     return X[:n, n_p:n_p + k]
+
+
+def _sweep_kernel(n, S_ref, X_ref):
+    """The symmetric sweep of the bordered tile (module docstring); pivots 0 … n−1."""
+    S = S_ref[...]
+    idx = lax.broadcasted_iota(jnp.int32, (S.shape[0],), 0)
+
+    def pivot(k, S):
+        e = jnp.where(idx == k, 1.0, 0.0).astype(S.dtype)
+        c = jnp.sum(S * e[:, None], axis=0)        # S[k, :] (= S[:, k]: S stays symmetric)
+        g = (c - e) * lax.rsqrt(jnp.sum(c * e))    # (c − e_k) / √S[k, k]
+        return S - g[:, None] * g[None, :]
+
+    X_ref[...] = lax.fori_loop(0, n, pivot, S)
+
+
+@functools.partial(jax.jit, static_argnames=("interpret", "num_warps"))
+def solve_sweep(M, B, *, interpret: bool = False, num_warps: int = NUM_WARPS):
+    """M⁻¹ B by the symmetric sweep (module docstring): M (n, n) symmetric positive definite
+    (used as given: the sweep reads its rows as its columns), B (n, k), n + k ≤ ``TILE``.
+    → (n, k)"""
+    n, k = _check(M, B, fits)
+    B = B.astype(M.dtype)
+    S = jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[:n, n:n + k].set(B).at[n:n + k, :n].set(B.T)
+    X = pl.pallas_call(functools.partial(_sweep_kernel, n), out_shape=jax.ShapeDtypeStruct(S.shape, S.dtype),
+                       interpret=interpret, **_compiler_params(interpret, num_warps))(S)
+    return X[:n, n:n + k]
 
 
 @functools.partial(jax.jit, static_argnames=("interpret", "num_warps"))

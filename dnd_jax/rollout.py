@@ -68,7 +68,8 @@ class RolloutConfig:
     # Eq. 9's solve with M (linalg.spd_solve): "auto" = the Pallas kernel on a GPU in float32
     # (linalg.AUTO_KERNEL_ON_GPU, up to linalg.KERNEL_MAX_BATCH systems), else the Cholesky
     # route; or "xla" (Cholesky), "pallas" (dnd_jax.linalg_pallas), "pallas_blocked" (its
-    # blocked elimination, opt-in), "interpret", "interpret_blocked"
+    # blocked elimination, opt-in), "pallas_sweep" (its symmetric sweep, opt-in), "interpret",
+    # "interpret_blocked", "interpret_sweep"
     solve_kernel: str = struct.field(pytree_node=False, default="auto")
 
     @property

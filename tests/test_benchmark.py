@@ -206,7 +206,7 @@ def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
     assert timing._opt_in_settings(cfg)["pallas_solve"].solve_kernel == "pallas"
     assert timing._opt_in_settings(cfg, jnp.float64) == {}
     monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", True)
-    assert set(timing._opt_in_settings(cfg)) == {"pallas_blocked_solve"}  # the blocked kernel stays opt-in
+    assert set(timing._opt_in_settings(cfg)) == {"pallas_blocked_solve", "pallas_sweep_solve"}  # opt-in kernels
     assert timing._opt_in_settings(cfg)["pallas_blocked_solve"].solve_kernel == "pallas_blocked"
 
 

@@ -142,12 +142,13 @@ def mass_systems():
     return np.stack(Ms), np.stack(Bs), np.stack(Xs)
 
 
-KERNELS = ("interpret", "interpret_blocked")  # the two Pallas programs, in Pallas's interpreter
+KERNELS = ("interpret", "interpret_blocked", "interpret_sweep")  # the Pallas programs, in Pallas's interpreter
 
 
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_pallas_solve_equals_mujoco_c(mass_systems, kernel):
-    """The kernel's Gauss–Jordan program (pivot by pivot, or by 16 × 16 blocks) on the body's M
+    """The kernel's program (Gauss–Jordan pivot by pivot or by 16 × 16 blocks; the symmetric
+    sweep) on the body's M
     (condition numbers ≈ 1e3) gives MuJoCo C's M⁻¹ B, one state at a time and batched (one
     program per state); so does the Cholesky route."""
     M, B, X = mass_systems
@@ -194,7 +195,7 @@ def test_pallas_solve_gradients_match_jax(systems, kernel):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * max(1.0, float(np.abs(want).max())))
 
 
-@pytest.mark.parametrize("kernel", ["pallas", "pallas_blocked"])
+@pytest.mark.parametrize("kernel", ["pallas", "pallas_blocked", "pallas_sweep"])
 def test_pallas_solve_lowers_to_triton_for_cuda(kernel):
     """The kernel is accepted by Pallas's Triton lowering (cross-lowered for CUDA here, with no
     GPU), batched too, and its reverse mode lowers to the same kernel."""

@@ -451,6 +451,7 @@ def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
     if linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype) == "xla":
         out["pallas_solve"] = cfg.replace(solve_kernel="pallas")
     out["pallas_blocked_solve"] = cfg.replace(solve_kernel="pallas_blocked")
+    out["pallas_sweep_solve"] = cfg.replace(solve_kernel="pallas_sweep")
     return out
 
 
