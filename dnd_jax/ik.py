@@ -26,9 +26,8 @@ Definitions used here (one frame; callers ``vmap`` over frames):
 - Joints with several children, the pelvis (0: hips 1, 2 and spine1 3) and spine3 (9: neck 12,
   collars 13, 14), are solved as HybrIK does for spine3: the orthogonal Procrustes (Kabsch) fit
   ``R = argmin Σ_k |R ô_k − p̂_k|²`` over their unit rest bone directions ``ô_k`` and unit
-  target directions ``p̂_k``: with ``H = Σ_k p̂_k ô_kᵀ = U S Vᵀ``,
-  ``R = U diag(1, 1, det(U Vᵀ)) Vᵀ``, computed without an SVD by Horn's quaternion form
-  (``procrustes_rotation``). Their twist angles are not used (the pelvis has none in
+  target directions ``p̂_k``, by SVD of ``H = Σ_k p̂_k ô_kᵀ = U S Vᵀ``:
+  ``R = U diag(1, 1, det(U Vᵀ)) Vᵀ``. Their twist angles are not used (the pelvis has none in
   the 23; φ_9 is ignored).
 
 Swing (single-child joints), in closed form without any axis normalisation, so that it is
@@ -44,7 +43,6 @@ Pure jnp: ``jit``/``vmap``/``grad``-able; normalisations are floored so gradient
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -91,95 +89,16 @@ def twist_rotation(axis, cos_sin):
     return eye + s[..., None, None] * A + (1.0 - c)[..., None, None] * (A @ A)
 
 
-# Kabsch without an SVD: Horn's quaternion form (J. Opt. Soc. Am. A 4(4), 1987). With
-# M = Hᵀ = Σ_k ô_k p̂_kᵀ, the rotation maximising tr(Rᵀ H) is the unit quaternion q maximising
-# qᵀ N q, N the traceless symmetric 4 × 4 matrix below: N's top eigenvector. Why not
-# ``jnp.linalg.svd`` (or ``eigh``): on a GPU each is a cuSOLVER call (with an LU for the
-# determinant), which XLA keeps out of its CUDA graphs as it did Eq. 9's cuSOLVER solve
-# (benchmarks/NOTES.md) — four such calls per window for two batches of 3 × 3 problems; cyclic
-# Jacobi on the 4 × 4 N is 36 elementwise rotations that fuse with the surrounding ops. Checked against scipy's Kabsch
-# (``Rotation.align_vectors``) in tests/test_ik.py.
-_JACOBI_SWEEPS = 6  # cyclic sweeps of the 6 pivots: quadratic convergence, float64 round-off by 5
-_JACOBI_PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
-
-
-def _horn_matrix(H):
-    """Horn's N from H = Σ p̂ ôᵀ (so S_ab = Σ ô_a p̂_b = H_ba).  (..., 3, 3) → 4 × 4 nested lists."""
-    S = lambda a, b: H[..., b, a]  # noqa: E731
-    xx, xy, xz, yx, yy, yz, zx, zy, zz = (S(a, b) for a in range(3) for b in range(3))
-    return [[xx + yy + zz, yz - zy, zx - xz, xy - yx],
-            [yz - zy, xx - yy - zz, xy + yx, zx + xz],
-            [zx - xz, xy + yx, yy - xx - zz, yz + zy],
-            [xy - yx, zx + xz, yz + zy, zz - xx - yy]]
-
-
-def _top_eigenvector_sym4(A):
-    """Eigenvector of the largest eigenvalue of a symmetric 4 × 4 matrix (nested lists of
-    (...) arrays), by cyclic Jacobi rotations written elementwise.  → (..., 4)"""
-    A = [list(row) for row in A]
-    one, zero = jnp.ones_like(A[0][0]), jnp.zeros_like(A[0][0])
-    V = [[one if i == j else zero for j in range(4)] for i in range(4)]
-    tiny = jnp.finfo(A[0][0].dtype).tiny
-    for _ in range(_JACOBI_SWEEPS):
-        for p, r in _JACOBI_PAIRS:
-            apq = A[p][r]
-            live = jnp.abs(apq) > tiny
-            tau = (A[r][r] - A[p][p]) / (2.0 * jnp.where(live, apq, 1.0))
-            t = jnp.where(live, jnp.where(tau >= 0, 1.0, -1.0) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau)), 0.0)
-            c = 1.0 / jnp.sqrt(1.0 + t * t)
-            s = t * c
-            # A ← Jᵀ A J and V ← V J, J the rotation by (c, s) in the (p, r) plane (A_pr → 0).
-            app, arr = A[p][p] - t * apq, A[r][r] + t * apq
-            for k in range(4):
-                if k not in (p, r):
-                    akp, akr = A[k][p], A[k][r]
-                    A[k][p] = A[p][k] = c * akp - s * akr
-                    A[k][r] = A[r][k] = s * akp + c * akr
-            A[p][p], A[r][r], A[p][r], A[r][p] = app, arr, zero, zero
-            for k in range(4):
-                vkp, vkr = V[k][p], V[k][r]
-                V[k][p], V[k][r] = c * vkp - s * vkr, s * vkp + c * vkr
-    lam = jnp.stack([A[i][i] for i in range(4)], -1)  # (..., 4)
-    pick = jax.nn.one_hot(jnp.argmax(lam, axis=-1), 4, dtype=lam.dtype)  # (..., 4), no gather
-    cols = jnp.stack([jnp.stack([V[k][i] for k in range(4)], -1) for i in range(4)], -2)  # (..., 4 vecs, 4)
-    return jnp.sum(pick[..., :, None] * cols, axis=-2)
-
-
-@jax.custom_jvp
-def _kabsch(H):
-    """argmax over SO(3) of tr(Rᵀ H).  (..., 3, 3) → (..., 3, 3)"""
-    return rot.quat_to_matrix(_top_eigenvector_sym4(_horn_matrix(H)))
-
-
-@_kabsch.defjvp
-def _kabsch_jvp(primals, tangents):
-    # At the maximum P = Rᵀ H is symmetric. Keeping skew(exp(−[ω]ε) Rᵀ (H + ε dH)) = 0 to first
-    # order gives [(tr P · I − P) ω]× = 2 skew(Rᵀ dH), so dR = R [ω]× with
-    # (tr P · I − P) ω = axial(Rᵀ dH − dHᵀ R): a 3 × 3 system, positive definite at a strict
-    # maximum (singular only where the fit is not unique: the ô_k all parallel), solved by its
-    # adjugate (no library call, as above).
-    (H,), (dH,) = primals, tangents
-    R = _kabsch(H)
-    P = rot.matmul3(jnp.swapaxes(R, -1, -2), H)
-    P = 0.5 * (P + jnp.swapaxes(P, -1, -2))
-    G = jnp.trace(P, axis1=-2, axis2=-1)[..., None, None] * jnp.eye(3, dtype=H.dtype) - P
-    X = rot.matmul3(jnp.swapaxes(R, -1, -2), dH)
-    X = X - jnp.swapaxes(X, -1, -2)
-    b = jnp.stack([X[..., 2, 1], X[..., 0, 2], X[..., 1, 0]], -1)
-    cof = jnp.stack([jnp.cross(G[..., 1, :], G[..., 2, :]), jnp.cross(G[..., 2, :], G[..., 0, :]),
-                     jnp.cross(G[..., 0, :], G[..., 1, :])], -2)  # rows: adj(G)ᵀ = adj(G) (symmetric)
-    det = jnp.sum(G[..., 0, :] * cof[..., 0, :], -1)
-    omega = rot.matvec3(cof, b) / det[..., None]
-    return R, rot.matmul3(R, rot.skew(omega))
-
-
 def procrustes_rotation(rest_dirs, target_dirs):
     """Kabsch: the rotation R minimising ``Σ_k |R ô_k − p̂_k|²``.  (K, 3), (K, 3) → (3, 3).
 
-    Needs the ``ô_k`` to span at least a plane (K ≥ 2, not all parallel). Horn's quaternion
-    form by Jacobi rotations (above); the derivative is the implicit one of the maximum."""
-    H = jnp.sum(target_dirs[:, :, None] * rest_dirs[:, None, :], axis=0)  # Σ p̂ ôᵀ (no dot kernel)
-    return _kabsch(H)
+    Needs the ``ô_k`` to span at least a plane (K ≥ 2, not all parallel)."""
+    H = jnp.einsum("ki,kj->ij", target_dirs, rest_dirs)  # Σ p̂ ôᵀ = U S Vᵀ
+    U, _, Vt = jnp.linalg.svd(H)
+    d = jnp.sign(jnp.linalg.det(U @ Vt))
+    d = jnp.where(d == 0, 1.0, d)
+    D = jnp.diag(jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d]))
+    return U @ D @ Vt
 
 
 def twist_axes(betas=None):

@@ -217,31 +217,3 @@ def test_ik_input_checks():
         ik.twist_from_rotations(jnp.zeros((23, 3, 3)))
     with pytest.raises(ValueError, match="q"):
         ik.q_to_rotations(jnp.zeros(74))
-
-
-def test_procrustes_is_one_fused_program_and_its_gradient_is_the_svds():
-    """The Kabsch fit compiles without a library (LAPACK/cuSOLVER) call, and its implicit
-    derivative equals JAX's autodiff of the SVD solution and central differences (float64),
-    coplanar rest directions (the pelvis' case) and noisy targets included."""
-    def svd_kabsch(rest, target):
-        U, _, Vt = jnp.linalg.svd(jnp.einsum("ki,kj->ij", target, rest))
-        d = jnp.sign(jnp.linalg.det(U @ Vt))
-        return U @ jnp.diag(jnp.stack([1.0, 1.0, d])) @ Vt
-
-    rng = np.random.default_rng(5)
-    rest = rng.normal(size=(3, 3))
-    rest[2] = rest[0] + rest[1]  # coplanar
-    rest /= np.linalg.norm(rest, axis=-1, keepdims=True)
-    hlo = jax.jit(ik.procrustes_rotation).lower(rest, rest).as_text()
-    assert "custom_call" not in hlo
-    w = jnp.asarray(rng.normal(size=(3, 3)))
-    f = lambda fit: (lambda r, t: jnp.sum(w * fit(r, t)))  # noqa: E731
-    ours, ref = jax.grad(f(ik.procrustes_rotation), (0, 1)), jax.grad(f(svd_kabsch), (0, 1))
-    for scale in (0.05, 0.5):
-        target = Rotation.random(random_state=rng).apply(rest) + scale * rng.normal(size=(3, 3))
-        for a, b in zip(ours(rest, target), ref(rest, target)):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
-        dt = rng.normal(size=(3, 3))
-        h = 1e-6
-        fd = (f(ik.procrustes_rotation)(rest, target + h * dt) - f(ik.procrustes_rotation)(rest, target - h * dt)) / (2 * h)
-        np.testing.assert_allclose(float(jnp.sum(ours(rest, target)[1] * dt)), float(fd), rtol=1e-6, atol=1e-8)
