@@ -26,9 +26,10 @@ diagonal halved)::
 tests/test_linalg.py checks values and gradients against JAX's own functions.
 
 ``spd_solve`` is the rollout's one call: M⁻¹ B by the Cholesky route above, or (on a GPU in
-float32 by default, ``AUTO_KERNEL_ON_GPU``; ``kernel="pallas"``) by one Pallas kernel
-(``dnd_jax.linalg_pallas``, Gauss–Jordan on a register tile), whose reverse mode
-(``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves with the same kernel.
+float32 by default, ``AUTO_KERNEL_ON_GPU``: ``kernel="pallas_sweep"``) by one Pallas kernel
+(``dnd_jax.linalg_pallas``: the symmetric sweep, or Gauss–Jordan or its blocked form, on a
+register tile), whose reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves
+with the same kernel.
 """
 
 from __future__ import annotations
@@ -147,26 +148,28 @@ def cho_solve(L, B):
 # KERNEL_MAX_BATCH go to the library all the same). On: H100, 2026-12-14 (benchmarks/NOTES.md),
 # the batch-1 window took 4.51 ms with it against 4.58 ms with cuSOLVER + cuBLAS, and the host
 # enqueued it in 0.78 ms against 3.2 ms (the library calls split XLA's CUDA graphs), which is
-# what ``infer``'s windows wait on.
+# what ``infer``'s windows wait on. Since the eighth session the kernel is the symmetric sweep:
+# 48 against Gauss–Jordan's 83 µs per solve on the H100, 3.69 against 4.24 ms per window in one
+# process (a probe, benchmarks/NOTES.md).
 AUTO_KERNEL_ON_GPU = True
 
 
 def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     """The route of ``spd_solve`` for an (n, n) system with k right-hand sides in ``dtype``:
-    ``"auto"`` → with ``AUTO_KERNEL_ON_GPU`` (on) the Pallas kernel on a GPU in float32 when it
-    fits its tile (one launch instead of a cuSOLVER factorisation and two cuBLAS solves,
-    ``dnd_jax.linalg_pallas``), else the Cholesky route (``"xla"``); ``"pallas"`` asks for the
-    kernel whatever the dtype (it needs a GPU); ``"interpret"`` runs the kernel's program
-    through Pallas's interpreter (tests); ``"pallas_blocked"`` / ``"interpret_blocked"`` and
-    ``"pallas_sweep"`` / ``"interpret_sweep"`` the same for the blocked elimination and the
-    symmetric sweep (``linalg_pallas.solve_blocked``, ``solve_sweep``; opt-in)."""
+    ``"auto"`` → with ``AUTO_KERNEL_ON_GPU`` (on) the symmetric-sweep Pallas kernel
+    (``"pallas_sweep"``, ``linalg_pallas.solve_sweep``) on a GPU in float32 when it fits its
+    tile (one launch instead of a cuSOLVER factorisation and two cuBLAS solves), else the
+    Cholesky route (``"xla"``). Named: ``"pallas"`` Gauss–Jordan (``linalg_pallas.solve``),
+    ``"pallas_blocked"`` its blocked form, ``"pallas_sweep"`` the sweep — whatever the dtype
+    (they need a GPU); ``"interpret"``, ``"interpret_blocked"``, ``"interpret_sweep"`` run the
+    same programs through Pallas's interpreter (tests)."""
     if kernel not in SOLVE_KERNELS:
         raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
     from dnd_jax.linalg_pallas import TILE, fits, fits_blocked
 
     if kernel == "auto":
         gpu32 = jax.default_backend() == "gpu" and jnp.dtype(dtype) == jnp.float32
-        return "pallas" if AUTO_KERNEL_ON_GPU and gpu32 and fits(n, k) else "xla"
+        return "pallas_sweep" if AUTO_KERNEL_ON_GPU and gpu32 and fits(n, k) else "xla"
     if kernel.endswith("_blocked") and not fits_blocked(n, k):
         raise ValueError(f"B: kernel {kernel!r} needs ⌈n / 16⌉ · 16 + k ≤ {TILE}, got n = {n}, k = {k}")
     if kernel in ("pallas", "interpret", "pallas_sweep", "interpret_sweep") and not fits(n, k):
@@ -178,7 +181,8 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
 # library route instead (one batched cuSOLVER factorisation and solve); None: never. H100,
 # 2026-12-14 (benchmarks/NOTES.md): the kernel took 0.28 ms for 64 systems against the
 # library's 0.47, and 1.00 ms for 1 024 against 0.64 (the library's on a TF32-made M, so
-# perhaps low): the switch lies between.
+# perhaps low): the switch lies between. (Those are Gauss–Jordan's figures; the sweep's batched
+# figures are not measured.)
 KERNEL_MAX_BATCH: int | None = 256
 
 

@@ -26,8 +26,8 @@ Measured on an H100 (2026-12-14, benchmarks/NOTES.md): ≈ 80 µs per solve at b
 pivot waits on two block-wide reductions, ≈ 1 µs — about the library route's ≈ 87 µs. The
 window is still faster with it (4.17 against 4.88 ms in one run): one kernel where the library
 route's three calls also split XLA's CUDA graphs, so the host enqueues the window in a quarter
-of the time. Batched it is 2× slower than the library, so "auto" takes it on a GPU only up to
-``linalg.KERNEL_MAX_BATCH`` systems (``linalg.AUTO_KERNEL_ON_GPU``).
+of the time. Batched it is 2× slower than the library, so "auto" takes a kernel (now the sweep,
+below) on a GPU only up to ``linalg.KERNEL_MAX_BATCH`` systems (``linalg.AUTO_KERNEL_ON_GPU``).
 
 ``solve_blocked`` (opt-in: ``linalg.spd_solve(kernel="pallas_blocked")``; slower on the H100,
 6.04 against 4.09 ms per window in one run, benchmarks/NOTES.md) is the same elimination by ``BLOCK`` × ``BLOCK`` pivot blocks, to cut the sequential
@@ -43,20 +43,26 @@ where A[R, :], A[:, R] and the update are products with the 0/1 selection matric
 body, 5 blocks: 80 pivots on a 16 × 16 block and 30 products (20 of them over the whole
 tile), against 75 pivots that each reduce the 128 × 128 tile twice.
 
-``solve_sweep`` (opt-in: ``linalg.spd_solve(kernel="pallas_sweep")``) is the same elimination
-written for the symmetry of M, to halve what each pivot reads and update the tile by a single
-product per element. The tile holds the bordered symmetric matrix S = [[M, B], [Bᵀ, 0]]
-(n + k ≤ P), and each pivot k is Goodnight's sweep (1979) with its swept diagonal left stale:
+``solve_sweep`` — the route ``linalg.spd_solve``'s "auto" takes on a GPU — is the same
+elimination written for the symmetry of M, so that each pivot reads one row of the tile and
+updates it by one product per element. The tile holds [[M, B], [0, 0]] and each pivot
+k = 0 … n−1 is Goodnight's sweep (1979) of the bordered symmetric matrix [[M, B], [Bᵀ, 0]],
+with its swept diagonal left stale:
 
     c ← S[k, :],   g ← (c − e_k) / √c_k,   S ← S − g gᵀ,
 
-which gives S[i, j] − c_i c_j / c_k off row and column k, c_i / c_k on them, and leaves S
-symmetric exactly (g_i g_j = g_j g_i), so row k is also column k and one masked sum serves
-both. After pivots 0 … n−1, S[:n, n:] = M⁻¹ B. (The full sweep would also set S[k, k] to
-−1 / c_k, a correction of −2 at (k, k) that no later pivot reads: S[:n, :n] ends as −M⁻¹ but
-for its diagonal, which is not used.) The pivots c_k are Gaussian elimination's, positive for
-a positive definite M. Per pivot and element: one multiply-add for the row, one for the
-update, against the Gauss–Jordan kernel's two masked sums, a select and a multiply-add.
+which gives S[i, j] − c_i c_j / c_k off row and column k and c_i / c_k on them. The block of
+M stays symmetric exactly (g_i g_j = g_j g_i), so row k is also column k there and one masked
+sum serves both; rows n … P−1 (the bordered matrix's Bᵀ block and below) are never pivot rows
+and never read, so they are left zero rather than filled with a transposed copy of B (on the
+H100 that copy was a fusion of its own, ≈ 28 µs per four steps). After the n pivots
+S[:n, n:] = M⁻¹ B. (The full sweep would also set S[k, k] to −1 / c_k, a correction of −2 at
+(k, k) that no later pivot reads: S[:n, :n] ends as −M⁻¹ but for its diagonal, not used.)
+The pivots c_k are Gaussian elimination's, positive for a positive definite M. Per pivot and
+element: one multiply-add for the row and one for the update, against the Gauss–Jordan
+kernel's two masked sums, a select and a multiply-add. H100 (2026-12-14, benchmarks/NOTES.md):
+48 against 83 µs per solve, 3.69 against 4.24 ms per window in one process (with the Bᵀ block
+still filled).
 """
 
 from __future__ import annotations
@@ -198,8 +204,7 @@ def solve_sweep(M, B, *, interpret: bool = False, num_warps: int = NUM_WARPS):
     (used as given: the sweep reads its rows as its columns), B (n, k), n + k ≤ ``TILE``.
     → (n, k)"""
     n, k = _check(M, B, fits)
-    B = B.astype(M.dtype)
-    S = jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[:n, n:n + k].set(B).at[n:n + k, :n].set(B.T)
+    S = jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[:n, n:n + k].set(B.astype(M.dtype))
     X = pl.pallas_call(functools.partial(_sweep_kernel, n), out_shape=jax.ShapeDtypeStruct(S.shape, S.dtype),
                        interpret=interpret, **_compiler_params(interpret, num_warps))(S)
     return X[:n, n:n + k]

@@ -65,11 +65,10 @@ class RolloutConfig:
     # frames per iteration of the compiled scan (jax.lax.scan's unroll; the motion is the same):
     # 0 = auto, 4 on a GPU (fewer loop trips to the host: benchmarks/NOTES.md), 1 elsewhere
     unroll: int = struct.field(pytree_node=False, default=0)
-    # Eq. 9's solve with M (linalg.spd_solve): "auto" = the Pallas kernel on a GPU in float32
-    # (linalg.AUTO_KERNEL_ON_GPU, up to linalg.KERNEL_MAX_BATCH systems), else the Cholesky
-    # route; or "xla" (Cholesky), "pallas" (dnd_jax.linalg_pallas), "pallas_blocked" (its
-    # blocked elimination, opt-in), "pallas_sweep" (its symmetric sweep, opt-in), "interpret",
-    # "interpret_blocked", "interpret_sweep"
+    # Eq. 9's solve with M (linalg.spd_solve): "auto" = the symmetric-sweep Pallas kernel on a
+    # GPU in float32 (linalg.AUTO_KERNEL_ON_GPU, up to linalg.KERNEL_MAX_BATCH systems), else
+    # the Cholesky route; or "xla" (Cholesky), "pallas_sweep", "pallas" (Gauss–Jordan),
+    # "pallas_blocked" (dnd_jax.linalg_pallas), "interpret", "interpret_blocked", "interpret_sweep"
     solve_kernel: str = struct.field(pytree_node=False, default="auto")
 
     @property

@@ -194,20 +194,20 @@ def test_backend_settings_name_their_same_run_baselines():
 
 
 def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
-    """A kernel that "auto" leaves off (Eq. 9's Pallas solve while AUTO_KERNEL_ON_GPU is off, its
-    blocked elimination always) is timed beside the default on a GPU; never on this CPU, and
-    not once "auto" picks it."""
+    """Each of Eq. 9's Pallas kernels that "auto" leaves off is timed beside the default on a
+    GPU; never on this CPU or in float64, and not the one "auto" picks."""
     from dnd_jax import linalg
 
     cfg = timing.BenchConfig().rollout_config()
     assert timing._opt_in_settings(cfg) == {}
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", False)
-    assert timing._opt_in_settings(cfg)["pallas_solve"].solve_kernel == "pallas"
+    got = timing._opt_in_settings(cfg)
+    assert {n: c.solve_kernel for n, c in got.items()} == {
+        "pallas_solve": "pallas", "pallas_blocked_solve": "pallas_blocked", "pallas_sweep_solve": "pallas_sweep"}
     assert timing._opt_in_settings(cfg, jnp.float64) == {}
     monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", True)
-    assert set(timing._opt_in_settings(cfg)) == {"pallas_blocked_solve", "pallas_sweep_solve"}  # opt-in kernels
-    assert timing._opt_in_settings(cfg)["pallas_blocked_solve"].solve_kernel == "pallas_blocked"
+    assert set(timing._opt_in_settings(cfg)) == {"pallas_solve", "pallas_blocked_solve"}  # auto: the sweep
 
 
 def test_bad_config_raises():

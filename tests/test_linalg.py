@@ -209,14 +209,13 @@ def test_pallas_solve_lowers_to_triton_for_cuda(kernel):
 
 
 def test_auto_solve_kernel_rule(monkeypatch):
-    """"auto" takes the kernel once it is switched on for GPUs (``AUTO_KERNEL_ON_GPU``) and then
-    only on a GPU, in float32, when n + k fits its 128 tile (never on this CPU); never the
-    blocked one."""
+    """"auto" takes the sweep kernel once it is switched on for GPUs (``AUTO_KERNEL_ON_GPU``) and
+    then only on a GPU, in float32, when n + k fits its 128 tile (never on this CPU)."""
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "xla"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == ("pallas" if linalg.AUTO_KERNEL_ON_GPU else "xla")
+    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == ("pallas_sweep" if linalg.AUTO_KERNEL_ON_GPU else "xla")
     monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", True)
-    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "pallas"
+    assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float32) == "pallas_sweep"
     assert linalg.resolve_solve_kernel("auto", C.NQ, K_RHS, jnp.float64) == "xla"
     assert linalg.resolve_solve_kernel("auto", C.NQ, 60, jnp.float32) == "xla"
     assert linalg_pallas.fits(C.NQ, 53) and not linalg_pallas.fits(C.NQ, 54)

@@ -440,19 +440,16 @@ def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
 
 
 def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
-    """On a GPU, the configs with each kernel that ``cfg``'s "auto" leaves off turned on (Eq. 9's
-    Pallas solve while ``linalg.AUTO_KERNEL_ON_GPU`` is off; its blocked elimination, always
-    opt-in): timed at batch 1 beside the default in the same run."""
+    """On a GPU, the configs with each of Eq. 9's Pallas kernels that ``cfg``'s "auto" leaves
+    off (``linalg.SOLVE_KERNELS``: Gauss–Jordan, the blocked elimination, the symmetric sweep):
+    timed at batch 1 beside the default in the same run."""
     from dnd_jax import linalg
 
     if jax.default_backend() != "gpu" or jnp.dtype(dtype) != jnp.float32 or cfg.solve_kernel != "auto":
         return {}
-    out = {}
-    if linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype) == "xla":
-        out["pallas_solve"] = cfg.replace(solve_kernel="pallas")
-    out["pallas_blocked_solve"] = cfg.replace(solve_kernel="pallas_blocked")
-    out["pallas_sweep_solve"] = cfg.replace(solve_kernel="pallas_sweep")
-    return out
+    auto = linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype)
+    kernels = {"pallas_solve": "pallas", "pallas_blocked_solve": "pallas_blocked", "pallas_sweep_solve": "pallas_sweep"}
+    return {name: cfg.replace(solve_kernel=k) for name, k in kernels.items() if k != auto}
 
 
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
