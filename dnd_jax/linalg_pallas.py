@@ -45,7 +45,7 @@ tile), against 75 pivots that each reduce the 128 × 128 tile twice.
 
 ``solve_sweep`` — the route ``linalg.spd_solve``'s "auto" takes on a GPU — is the same
 elimination written for the symmetry of M, so that each pivot reads one row of the tile and
-updates it by one product per element. The tile holds [[M, B], [0, 0]] and each pivot
+updates the tile by one product per element. The tile holds [[M, B], [0, 0]] and each pivot
 k = 0 … n−1 is Goodnight's sweep (1979) of the bordered symmetric matrix [[M, B], [Bᵀ, 0]],
 with its swept diagonal left stale:
 
@@ -191,7 +191,7 @@ def _sweep_kernel(n, S_ref, X_ref):
 
     def pivot(k, S):
         e = jnp.where(idx == k, 1.0, 0.0).astype(S.dtype)
-        c = jnp.sum(S * e[:, None], axis=0)        # S[k, :] (= S[:, k]: S stays symmetric)
+        c = jnp.sum(S * e[:, None], axis=0)        # S[k, :] (= S[:n, k] in M's block, which stays symmetric)
         g = (c - e) * lax.rsqrt(jnp.sum(c * e))    # (c − e_k) / √S[k, k]
         return S - g[:, None] * g[None, :]
 
