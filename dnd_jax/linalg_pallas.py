@@ -198,27 +198,29 @@ def _sweep_kernel(n, S_ref, X_ref):
     X_ref[...] = lax.fori_loop(0, n, pivot, S)
 
 
+def _solve_augmented(kernel, M, B, interpret: bool, num_warps: int):
+    """Run ``kernel(n, ref, out)`` on the tile [[M, B], [0, 0]] and read M⁻¹ B from its columns
+    n … n + k − 1 (the tile that Gauss–Jordan and the sweep share)."""
+    n, k = _check(M, B, fits)
+    A = jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[:n, n:n + k].set(B.astype(M.dtype))
+    X = pl.pallas_call(functools.partial(kernel, n), out_shape=jax.ShapeDtypeStruct(A.shape, A.dtype),
+                       interpret=interpret, **_compiler_params(interpret, num_warps))(A)
+    return X[:n, n:n + k]
+
+
 @functools.partial(jax.jit, static_argnames=("interpret", "num_warps"))
 def solve_sweep(M, B, *, interpret: bool = False, num_warps: int = NUM_WARPS):
     """M⁻¹ B by the symmetric sweep (module docstring): M (n, n) symmetric positive definite
     (used as given: the sweep reads its rows as its columns), B (n, k), n + k ≤ ``TILE``.
     → (n, k)"""
-    n, k = _check(M, B, fits)
-    S = jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[:n, n:n + k].set(B.astype(M.dtype))
-    X = pl.pallas_call(functools.partial(_sweep_kernel, n), out_shape=jax.ShapeDtypeStruct(S.shape, S.dtype),
-                       interpret=interpret, **_compiler_params(interpret, num_warps))(S)
-    return X[:n, n:n + k]
+    return _solve_augmented(_sweep_kernel, M, B, interpret, num_warps)
 
 
 @functools.partial(jax.jit, static_argnames=("interpret", "num_warps"))
 def solve(M, B, *, interpret: bool = False, num_warps: int = NUM_WARPS):
     """M⁻¹ B by the kernel: M (n, n) symmetric positive definite (used as given), B (n, k),
     n + k ≤ ``TILE``.  → (n, k)"""
-    n, k = _check(M, B, fits)
-    A = jnp.zeros((TILE, TILE), M.dtype).at[:n, :n].set(M).at[:n, n:n + k].set(B.astype(M.dtype))
-    X = pl.pallas_call(functools.partial(_kernel, n), out_shape=jax.ShapeDtypeStruct(A.shape, A.dtype),
-                       interpret=interpret, **_compiler_params(interpret, num_warps))(A)
-    return X[:n, n:n + k]
+    return _solve_augmented(_kernel, M, B, interpret, num_warps)
 
 
-__all__ = ["BLOCK", "NUM_WARPS", "TILE", "fits", "fits_blocked", "solve", "solve_blocked"]
+__all__ = ["BLOCK", "NUM_WARPS", "TILE", "fits", "fits_blocked", "solve", "solve_blocked", "solve_sweep"]

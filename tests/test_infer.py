@@ -84,7 +84,6 @@ def test_chunks_of_windows_give_the_motion_of_one_call_per_window(clip, motion, 
     np.testing.assert_allclose(single.betas, motion.betas, atol=1e-6)
 
 
-
 def test_forward_motion_clip_equals_chained_forward_motion():
     """``model.forward_motion_clip`` on 3 windows = three ``model.forward_motion`` calls, each
     from the last one's final state (the first from the state estimate)."""

@@ -415,8 +415,9 @@ def test_projection_keeps_contacts_still_and_above_ground(body):
 def test_gpu_settings_change_no_motion(body, solve_kernel):
     """The GPU's speed settings — the scan unrolled 4 frames per iteration, Eq. 9's solve (each
     of its Pallas programs: the sweep, the default, and the opt-in Gauss–Jordan and blocked
-    ones) and the box QP as Pallas kernels (run by Pallas's interpreter here) — give the default program's motion, whose QPs match qpsolvers and whose
-    dynamics match MuJoCo C (the tests around this one)."""
+    ones) and the box QP as Pallas kernels (run by Pallas's interpreter here) — give the
+    default program's motion, whose QPs match qpsolvers and whose dynamics match MuJoCo C (the
+    tests around this one)."""
     inp, st = _walk_inputs(body, np.random.default_rng(5))
     key = jax.random.PRNGKey(1)
     _, ref = _run(CFG_QP)(body, inp, st, key)
