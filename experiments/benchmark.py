@@ -52,6 +52,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "(the networks and infer only)")
     p.add_argument("--no-grad", action="store_true", help="skip fwd+bwd of the rollout")
     p.add_argument("--no-model-grad", action="store_true", help="skip fwd+bwd of the whole model window")
+    p.add_argument("--profile", action="store_true", help="add a profiler summary of the batch-1 and the "
+                   "largest batched rollout, the model window and infer (dnd_jax.bench.profile)")
     p.add_argument("--quick", action="store_true", help="tiny run for tests (T = 4, batch 1 and 2, float64)")
     p.add_argument("--out", type=Path, default=None,
                    help="JSON path (default benchmarks/<device>-<date>.json; '-' for none)")
@@ -74,6 +76,8 @@ def bench_config(args: argparse.Namespace) -> timing.BenchConfig:
         changes["grad"] = False
     if args.no_model_grad:
         changes["model_grad"] = False
+    if args.profile:
+        changes["profile"] = True
     return base.replace(**changes)
 
 

@@ -24,7 +24,7 @@ from experiments import benchmark
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "quick.json"
-    res = benchmark.main(["--quick", "--out", str(out)])
+    res = benchmark.main(["--quick", "--profile", "--out", str(out)])
     return res, json.loads(out.read_text())
 
 
@@ -62,6 +62,13 @@ def test_json_has_every_figure(result):
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
     assert "rollout, batch 1" in table and "peers" in table and "mj_step" in table
+    # --profile: a profiler summary of the batch-1 and the largest batched rollout (and of the
+    # model window and infer where they ran), each with the runtime's events of 3 calls.
+    labels = [label for label, _ in timing._profiled(js)]
+    assert labels[:2] == ["rollout, batch 1", "rollout, batch 2"], labels
+    for _, summary in timing._profiled(js):
+        assert summary["calls"] == 3 and (summary["device"] or summary["host"])
+    assert "profiles (per call" in table
 
 
 @pytest.mark.slow

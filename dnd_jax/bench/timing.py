@@ -24,6 +24,9 @@ Method
   CPU, on the same window; each is first checked against ours (or, for the paper's SOCP,
   against a direct cvxpy solve of the same problem) in ``check_dtype`` (float64), with the
   largest |q − q_ours| and the tolerance recorded, then timed per window like ours.
+- **Profile** (``profile``, off unless asked): after their timing, the batch-1 and the largest
+  batched rollout, the model window and ``infer`` are called three more times under JAX's
+  profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
 - **Memory**: XLA's own accounting of each executable (argument, output, temporary bytes) and,
   where the device reports it (GPUs), ``memory_stats()['peak_bytes_in_use']`` after each stage.
 """
@@ -49,6 +52,7 @@ from dnd_jax import rollout as R
 from dnd_jax.rotations import euler_to_matrix, matrix_to_euler
 
 from dnd_jax.bench import peers
+from dnd_jax.bench import profile as prof
 
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 CONFIGS = ("small", "paper")
@@ -82,6 +86,8 @@ class BenchConfig:
     model_batch_sizes: tuple = (1, 8, 64, 256)  # windows per call for the networks and the whole model
     config: str = "small"             # network config: "small" (CPU) or "paper" (GPU)
     seed: int = 0
+    profile: bool = False             # a profiler summary (``bench.profile``) of the batch-1 rollout,
+                                      # the largest batched one, the model window and infer
 
     def __post_init__(self):
         if self.dtype not in DTYPES or self.check_dtype not in DTYPES:
@@ -333,16 +339,19 @@ def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = 
 
 
 def sweep(make_fn: Callable[[int], Callable], make_args: Callable[[int], tuple], sizes, bcfg: BenchConfig,
-          frames_per_window: int, batch1: dict | None = None) -> list[dict]:
+          frames_per_window: int, batch1: dict | None = None, profile: bool = False) -> list[dict]:
     """Batched figures for each B in ``sizes`` until a call exceeds ``max_call_s`` or memory
-    runs out (module docstring). ``batch1``: the latency figure, reused as the B = 1 row."""
+    runs out (module docstring). ``batch1``: the latency figure, reused as the B = 1 row.
+    ``profile``: the largest B measured here also gets a profiler summary (``bench.profile``)."""
     rows = []
+    last = None  # (B, compiled, its row) of the largest batch measured here
     for b in sizes:
         if b == 1 and batch1 is not None:
-            fig = dict(batch1)
+            fig = {k: v for k, v in batch1.items() if k != "profile"}  # that figure has it
         else:
             try:
-                fig, _ = measure(make_fn(b), make_args(b), bcfg)
+                fig, compiled = measure(make_fn(b), make_args(b), bcfg)
+                last = (b, compiled, fig)
             except Exception as e:
                 if _is_oom(e):
                     rows.append({"batch": b, "stopped": f"out of memory: {str(e).splitlines()[0][:200]}"})
@@ -355,6 +364,9 @@ def sweep(make_fn: Callable[[int], Callable], make_args: Callable[[int], tuple],
         if per_call > bcfg.max_call_s:
             rows.append({"batch": None, "stopped": f"one call took {per_call:.2f} s > max_call_s = {bcfg.max_call_s}"})
             break
+    if profile and last is not None:
+        b, compiled, fig = last
+        fig["profile"] = prof.profile_calls(lambda: _block(compiled(*make_args(b))))
     return rows
 
 
@@ -468,6 +480,8 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
         inputs, init = to_device(window[0], dtype), to_device(window[1], dtype)
         cfg = bcfg.rollout_config()
         fwd1, exe = measure(rollout_fn(cfg), (body, inputs, init), bcfg)
+        if bcfg.profile:
+            fwd1["profile"] = prof.profile_calls(lambda: _block(exe(body, inputs, init)))
         executables = {"qp" if bcfg.qp else "no_qp": exe}
         out["batch1"] = {"fwd": fwd1}
         if bcfg.qp:  # the bare MuJoCo C / torch loops compare with this
@@ -493,7 +507,7 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
 
         out["batched"] = {
             "fwd": sweep(lambda b: batched(rollout_fn(cfg), False), args, bcfg.batch_sizes, bcfg,
-                         bcfg.T, batch1=fwd1),
+                         bcfg.T, batch1=fwd1, profile=bcfg.profile),
         }
         if save is not None:
             save(out)
@@ -818,7 +832,9 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         def window(p, c, b_, st):
             return M.forward_window(p, mcfg, c, b_, K, st, first=first, dtype=dtype)
 
-        fwd1, _ = measure(window, (params, crops, boxes, state), bcfg)
+        fwd1, exe = measure(window, (params, crops, boxes, state), bcfg)
+        if bcfg.profile:
+            fwd1["profile"] = prof.profile_calls(lambda: _block(exe(params, crops, boxes, state)))
         fw["batch1"] = {"fwd": fwd1}
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
@@ -844,6 +860,8 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
                         warmup=bcfg.warmup)
         inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s, **tm.to_dict()}
+        if bcfg.profile:
+            inf["profile"] = prof.profile_calls(run)
         # A longer clip: its windows are chained (each starts from the last one's state) but
         # dispatched without waiting, so the host's work per window overlaps the device's.
         long_video = np.concatenate([video] * INFER_LONG_WINDOWS, axis=0)
@@ -1019,6 +1037,36 @@ def format_table(res: dict) -> str:
         lines.append(f"  {'(MuJoCo mj_step × T in C)':24s} {'':6s} {'':9s} {'':7s} {floor['per_window']['median_ms']:10.3f}"
                      "   (not our physics: the floor under a per-step C loop)")
     lines.append(_format_model(res))
+    lines.append(_format_profiles(res))
+    return "\n".join(lines)
+
+
+def _profiled(res: dict) -> list[tuple[str, dict]]:
+    """(label, summary) of every figure that carries a profiler summary (``--profile``)."""
+    out = []
+    ro, model = res.get("rollout", {}), res.get("model", {})
+    if "profile" in ro.get("batch1", {}).get("fwd", {}):
+        out.append(("rollout, batch 1", ro["batch1"]["fwd"]["profile"]))
+    for r in ro.get("batched", {}).get("fwd", []):
+        if "profile" in r:
+            out.append((f"rollout, batch {r['batch']}", r["profile"]))
+    fw = model.get("forward_window", {})
+    if "profile" in fw.get("batch1", {}).get("fwd", {}):
+        out.append(("model window, batch 1", fw["batch1"]["fwd"]["profile"]))
+    if "profile" in model.get("infer", {}):
+        out.append(("infer, one window", model["infer"]["profile"]))
+    return out
+
+
+def _format_profiles(res: dict) -> str:
+    """The ``--profile`` part of ``format_table`` (empty without it)."""
+    items = _profiled(res)
+    if not items:
+        return ""
+    lines = ["", "profiles (per call; the JSON has each line's largest events and gaps)"]
+    for label, summary in items:
+        lines.append(f"  {label}")
+        lines += [f"    {line}" for line in prof.describe(summary)]
     return "\n".join(lines)
 
 

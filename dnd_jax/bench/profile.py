@@ -1,0 +1,118 @@
+"""Where a timed call's time goes (``python -m experiments.benchmark --profile``; issue 7).
+
+A few calls of an already compiled function are traced with JAX's profiler
+(``jax.profiler.start_trace``: XLA's own instrumentation, every kernel on each GPU stream and
+every thunk and runtime step on the host's threads) and the trace is summarised, not kept:
+
+- per device line (a GPU stream, or XLA's per-module and per-op lines): events, busy time and
+  span per call, the largest kernels, and the idle **gaps** longer than ``GAP_US`` between one
+  event and the next with the events either side — what the device waited for (the host
+  enqueueing, a copy, a loop's trip to the host, a library call outside XLA's CUDA graphs);
+- per host thread: the largest events (on a CPU these are the kernels themselves; on a GPU,
+  the runtime's launches, copies and waits). Python frames (``$file.py:N name``, the profiler's
+  Python tracer) are left out: the benchmark's own harness would top every list.
+
+Every figure is per call (totals over ``calls`` divided by it). A summary and not the trace: a
+trace of three windows is megabytes, and the benchmark's JSON must travel back from a GPU
+machine; the summary is what ``benchmarks/NOTES.md`` rows cite. The profiler is JAX's — this
+module only reads its ``ProfileData`` (``jax.profiler.ProfileData``).
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import tempfile
+from typing import Any, Callable
+
+import jax
+
+GAP_US = 20.0  # an idle stretch of a device line longer than this is listed as a gap
+TOP = 15       # events listed per line (the largest by total time)
+
+
+def _table(events, calls: int, top: int) -> list:
+    """[[name, count per call, µs per call], ...] of the ``top`` names by total duration."""
+    names: dict[str, list] = {}
+    for e in events:
+        v = names.setdefault(e.name, [0, 0.0])
+        v[0] += 1
+        v[1] += e.duration_ns / 1e3
+    rows = sorted(names.items(), key=lambda kv: -kv[1][1])[:top]
+    return [[name[:100], round(n / calls, 2), round(us / calls, 2)] for name, (n, us) in rows]
+
+
+def _device_line(events, calls: int, top: int) -> dict:
+    events = sorted(events, key=lambda e: e.start_ns)
+    busy = sum(e.duration_ns for e in events) / 1e3
+    span = (max(e.start_ns + e.duration_ns for e in events) - events[0].start_ns) / 1e3
+    gaps = []
+    for a, b in zip(events, events[1:]):
+        g = (b.start_ns - a.start_ns - a.duration_ns) / 1e3
+        if g > GAP_US:
+            gaps.append([round(g, 1), a.name[:60], b.name[:60]])
+    gaps.sort(key=lambda g: -g[0])
+    return {"events_per_call": round(len(events) / calls, 2), "busy_us_per_call": round(busy / calls, 2),
+            "span_us_per_call": round(span / calls, 2), "gaps_per_call": round(len(gaps) / calls, 2),
+            "gap_us_per_call": round(sum(g[0] for g in gaps) / calls, 2),
+            "top": _table(events, calls, top), "largest_gaps": gaps[:top]}
+
+
+def summarise(data, calls: int, top: int = TOP) -> dict:
+    """A ``jax.profiler.ProfileData`` of ``calls`` calls → {"device": {line: …}, "host": {line: …}}."""
+    device: dict[str, Any] = {}
+    host: dict[str, Any] = {}
+    for plane in data.planes:
+        is_device = plane.name.startswith("/device:")
+        if not (is_device or plane.name.startswith("/host:CPU")):
+            continue
+        for line in plane.lines:
+            events = [e for e in line.events if not e.name.startswith("$")]
+            if not events:
+                continue
+            key = f"{plane.name} {line.name}"
+            if is_device:
+                device[key] = _device_line(events, calls, top)
+            else:
+                host[key] = {"events_per_call": round(len(events) / calls, 2), "top": _table(events, calls, top)}
+    return {"calls": calls, "gap_us": GAP_US, "device": device, "host": host}
+
+
+def profile_calls(call: Callable[[], Any], calls: int = 3, top: int = TOP) -> dict:
+    """Trace ``calls`` calls of ``call()`` (which must wait for its result, e.g. a
+    ``block_until_ready`` around a compiled function) after one untraced call, and summarise
+    them (``summarise``). A backend whose profiler writes no trace gives {"unavailable": why}."""
+    if not isinstance(calls, int) or calls < 1:
+        raise ValueError(f"calls: expected a positive int, got {calls!r}")
+    call()
+    with tempfile.TemporaryDirectory(prefix="dnd_jax_profile_") as d:
+        jax.profiler.start_trace(d)
+        try:
+            for _ in range(calls):
+                call()
+        finally:
+            jax.profiler.stop_trace()
+        files = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
+        if not files:
+            return {"unavailable": f"the profiler wrote no trace under {d}"}
+        data = jax.profiler.ProfileData.from_file(files[0])
+        return summarise(data, calls, top)
+
+
+def describe(summary: dict, kernels: int = 3) -> list[str]:
+    """A few printed lines of ``summarise``'s result: the busiest device line (busy time of its
+    span, events, gaps and the largest kernels), or on a device-less trace (CPU) the busiest
+    host thread's largest events."""
+    if "unavailable" in summary:
+        return [summary["unavailable"]]
+    if summary["device"]:
+        name, d = max(summary["device"].items(), key=lambda kv: kv[1]["busy_us_per_call"])
+        top = ", ".join(f"{k[:40]} {us:.0f} µs" for k, _, us in d["top"][:kernels])
+        return [f"{name}: busy {d['busy_us_per_call']:.0f} of {d['span_us_per_call']:.0f} µs per call, "
+                f"{d['events_per_call']:.0f} events, {d['gaps_per_call']:.0f} gaps > {summary['gap_us']:.0f} µs "
+                f"({d['gap_us_per_call']:.0f} µs)", f"  largest: {top}"]
+    if summary["host"]:
+        name, h = max(summary["host"].items(), key=lambda kv: kv[1]["events_per_call"])
+        top = ", ".join(f"{k[:40]} {us:.0f} µs" for k, _, us in h["top"][:kernels])
+        return [f"{name}: {h['events_per_call']:.0f} events per call; largest: {top}"]
+    return ["the trace holds no events"]
