@@ -67,3 +67,11 @@ def test_the_benchmark_profiles_on_request_and_its_largest_batch_only():
     assert [r["batch"] for r in rows] == [1, 2, 4]
     assert ["profile" in r for r in rows] == [False, False, True]
     assert rows[2]["profile"]["calls"] == 3
+
+
+def test_describe_prefers_a_gpu_stream_to_the_per_module_line():
+    line = lambda busy: {"busy_us_per_call": busy, "span_us_per_call": busy, "events_per_call": 1,  # noqa: E731
+                         "gaps_per_call": 0, "gap_us_per_call": 0, "top": [["k", 1, busy]]}
+    s = {"calls": 1, "gap_us": 20.0, "host": {},
+         "device": {"/device:GPU:0 XLA Modules": line(900.0), "/device:GPU:0 Stream #13(Compute)": line(400.0)}}
+    assert "Stream #13" in profile.describe(s)[0]

@@ -100,13 +100,16 @@ def profile_calls(call: Callable[[], Any], calls: int = 3, top: int = TOP) -> di
 
 
 def describe(summary: dict, kernels: int = 3) -> list[str]:
-    """A few printed lines of ``summarise``'s result: the busiest device line (busy time of its
-    span, events, gaps and the largest kernels), or on a device-less trace (CPU) the busiest
-    host thread's largest events."""
+    """A few printed lines of ``summarise``'s result: the busiest device stream (busy time of
+    its span, events, gaps and the largest kernels), or on a device-less trace (CPU) the
+    busiest host thread's largest events."""
     if "unavailable" in summary:
         return [summary["unavailable"]]
     if summary["device"]:
-        name, d = max(summary["device"].items(), key=lambda kv: kv[1]["busy_us_per_call"])
+        # A GPU's streams ("Stream #…") hold its kernels; its "XLA Modules"/"XLA Ops" lines
+        # span the same time per program or per HLO op, so a stream is preferred.
+        streams = {k: v for k, v in summary["device"].items() if "Stream" in k} or summary["device"]
+        name, d = max(streams.items(), key=lambda kv: kv[1]["busy_us_per_call"])
         top = ", ".join(f"{k[:40]} {us:.0f} µs" for k, _, us in d["top"][:kernels])
         return [f"{name}: busy {d['busy_us_per_call']:.0f} of {d['span_us_per_call']:.0f} µs per call, "
                 f"{d['events_per_call']:.0f} events, {d['gaps_per_call']:.0f} gaps > {summary['gap_us']:.0f} µs "
