@@ -27,7 +27,8 @@ Definitions used here (one frame; callers ``vmap`` over frames):
   collars 13, 14), are solved as HybrIK does for spine3: the orthogonal Procrustes (Kabsch) fit
   ``R = argmin Σ_k |R ô_k − p̂_k|²`` over their unit rest bone directions ``ô_k`` and unit
   target directions ``p̂_k``, by SVD of ``H = Σ_k p̂_k ô_kᵀ = U S Vᵀ``:
-  ``R = U diag(1, 1, det(U Vᵀ)) Vᵀ``. Their twist angles are not used (the pelvis has none in
+  ``R = U diag(1, 1, det(U Vᵀ)) Vᵀ`` (or, opt-in, ``KABSCH_METHOD = "horn"``: Horn's
+  quaternion form with no library call, ``procrustes_rotation``). Their twist angles are not used (the pelvis has none in
   the 23; φ_9 is ignored).
 
 Swing (single-child joints), in closed form without any axis normalisation, so that it is
@@ -43,6 +44,7 @@ Pure jnp: ``jit``/``vmap``/``grad``-able; normalisations are floored so gradient
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -89,16 +91,104 @@ def twist_rotation(axis, cos_sin):
     return eye + s[..., None, None] * A + (1.0 - c)[..., None, None] * (A @ A)
 
 
-def procrustes_rotation(rest_dirs, target_dirs):
+# The Kabsch fit's method: "svd" (default, ``jnp.linalg.svd``) or "horn" (opt-in, below). On a
+# GPU the SVD is a cuSOLVER call, which XLA keeps out of its CUDA graphs; in the H100 window's
+# profile each of its two calls is followed by an idle gap of ≈ 0.2 ms (benchmarks/NOTES.md,
+# 2026-12-14). "horn" has no library call; it stays opt-in until the benchmark's
+# "window, with horn Kabsch" row shows its GPU compile and run time beside the SVD's.
+KABSCH_METHOD = "svd"
+KABSCH_METHODS = ("svd", "horn")
+
+
+def procrustes_rotation(rest_dirs, target_dirs, method: str | None = None):
     """Kabsch: the rotation R minimising ``Σ_k |R ô_k − p̂_k|²``.  (K, 3), (K, 3) → (3, 3).
 
-    Needs the ``ô_k`` to span at least a plane (K ≥ 2, not all parallel)."""
+    Needs the ``ô_k`` to span at least a plane (K ≥ 2, not all parallel). ``method``: "svd"
+    or "horn" (default ``KABSCH_METHOD``)."""
+    method = KABSCH_METHOD if method is None else method
+    if method not in KABSCH_METHODS:
+        raise ValueError(f"method: expected one of {KABSCH_METHODS}, got {method!r}")
     H = jnp.einsum("ki,kj->ij", target_dirs, rest_dirs)  # Σ p̂ ôᵀ = U S Vᵀ
+    if method == "horn":
+        return _kabsch_horn(H)
     U, _, Vt = jnp.linalg.svd(H)
     d = jnp.sign(jnp.linalg.det(U @ Vt))
     d = jnp.where(d == 0, 1.0, d)
     D = jnp.diag(jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d]))
     return U @ D @ Vt
+
+
+# Kabsch by Horn's quaternion form (J. Opt. Soc. Am. A 4(4), 1987): with S = Hᵀ, the rotation
+# maximising tr(Rᵀ H) is the unit quaternion q maximising qᵀ N q, N the traceless symmetric 4 × 4
+# matrix of ``_horn_matrix``: N's top eigenvector. Found by squaring the shifted N + σI
+# (σ = |N|_F: positive semi-definite, same top eigenvector) ``_HORN_SQUARINGS`` times, each square
+# a 4 × 4 product (a dot, not a long elementwise chain: a cyclic-Jacobi form of 36 written-out
+# rotations made the H100 window compile for 143.6 s, benchmarks/NOTES.md), then one Newton step
+# on SO(3) that takes the float32 round-off of the squarings (≈ 2e-6) to the SVD's level.
+_HORN_SQUARINGS = 12  # (N + σI)^(2^12): the top eigenvector to (λ₂ + σ)/(λ₁ + σ) ^ 4096
+
+
+def _horn_matrix(H):
+    """Horn's N (4, 4) from H = Σ p̂ ôᵀ (S_ab = Σ ô_a p̂_b = H_ba).  (3, 3) → (4, 4)."""
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = (H[b, a] for a in range(3) for b in range(3))
+    return jnp.stack([jnp.stack(r) for r in (
+        [xx + yy + zz, yz - zy, zx - xz, xy - yx],
+        [yz - zy, xx - yy - zz, xy + yx, zx + xz],
+        [zx - xz, xy + yx, yy - xx - zz, yz + zy],
+        [xy - yx, zx + xz, yz + zy, zz - xx - yy])])
+
+
+def _top_eigenvector_sym4(N):
+    """Unit top eigenvector (4,) of a symmetric (4, 4) by repeated squaring of N + σI, each square
+    normalised by its trace; the limit is rank one, so its column of largest diagonal entry is
+    the eigenvector (then one power step with N + σI)."""
+    tiny = jnp.finfo(N.dtype).tiny
+    Ns = N + jnp.sqrt(jnp.sum(N * N)) * jnp.eye(4, dtype=N.dtype)
+    P = Ns / jnp.maximum(jnp.trace(Ns), tiny)
+    for _ in range(_HORN_SQUARINGS):
+        P = jnp.matmul(P, P, precision="highest")
+        P = P / jnp.maximum(jnp.trace(P), tiny)
+    v = Ns @ P[:, jnp.argmax(jnp.diagonal(P))]
+    return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), tiny))
+
+
+def _kabsch_normal(R, H):
+    """At R: P = Rᵀ H symmetrised, G = tr P · I − P, and ``adj(G)``, det G.  The maximiser of
+    tr(Rᵀ H) has P symmetric; G is positive definite at a strict maximum (singular only when
+    the fit is not unique: the ô_k all parallel)."""
+    P = rot.matmul3(R.T, H)
+    P = 0.5 * (P + P.T)
+    G = jnp.trace(P) * jnp.eye(3, dtype=H.dtype) - P
+    adj = jnp.stack([jnp.cross(G[1], G[2]), jnp.cross(G[2], G[0]), jnp.cross(G[0], G[1])])  # symmetric
+    return adj, jnp.sum(G[0] * adj[0])
+
+
+def _axial(X):
+    """(X₂₁, X₀₂, X₁₀) of a (3, 3): the vector of its antisymmetric part, doubled."""
+    return jnp.stack([X[2, 1], X[0, 2], X[1, 0]])
+
+
+@jax.custom_jvp
+def _kabsch_horn(H):
+    """argmax over SO(3) of tr(Rᵀ H).  (3, 3) → (3, 3)"""
+    R = rot.quat_to_matrix(_top_eigenvector_sym4(_horn_matrix(H)))
+    # Newton on R exp([ω]×): skew(Rᵀ H) = 0 to first order gives (tr P · I − P) ω = axial(P − Pᵀ).
+    P = rot.matmul3(R.T, H)
+    adj, det = _kabsch_normal(R, H)
+    det = jnp.where(jnp.abs(det) > jnp.finfo(H.dtype).tiny, det, 1.0)
+    return rot.matmul3(R, rot.axis_angle_to_matrix(rot.matvec3(adj, _axial(P - P.T)) / det))
+
+
+@_kabsch_horn.defjvp
+def _kabsch_horn_jvp(primals, tangents):
+    # Differentiating skew(Rᵀ H) = 0 with dR = R [ω]×: (tr P · I − P) ω = axial(Rᵀ dH − dHᵀ R),
+    # solved by the adjugate (the derivative of the maximum, implicit; no iteration differentiated).
+    (H,), (dH,) = primals, tangents
+    R = _kabsch_horn(H)
+    adj, det = _kabsch_normal(R, H)
+    X = rot.matmul3(R.T, dH)
+    omega = rot.matvec3(adj, _axial(X - X.T)) / det
+    return R, rot.matmul3(R, rot.skew(omega))
 
 
 def twist_axes(betas=None):

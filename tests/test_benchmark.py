@@ -54,6 +54,9 @@ def test_json_has_every_figure(result):
     for stage in ("backbone", "dynet_pd"):
         assert "median_ms" in model[stage]["batch1"]["fwd"], stage
     assert "skipped" in model["forward_window"] or "median_ms" in model["forward_window"]["batch1"]["fwd"]
+    if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
+        assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
+        assert "with horn_kabsch" in timing.format_table(res)
     assert "skipped" in model["infer"] or "median_ms" in model["infer"]
     if "median_ms" in model["infer"]:
         lv = model["infer"]["long_video"]

@@ -217,3 +217,68 @@ def test_ik_input_checks():
         ik.twist_from_rotations(jnp.zeros((23, 3, 3)))
     with pytest.raises(ValueError, match="q"):
         ik.q_to_rotations(jnp.zeros(74))
+
+
+def _fit_cases(rng, n):
+    """Kabsch problems (rest, target) of 3 unit directions, scipy's fit for each: noisy rotations,
+    a planar rest set (2 directions), and targets mirrored (det H < 0, a reflection fits best)."""
+    out = []
+    for i in range(n):
+        k = 2 if i % 4 == 1 else 3
+        rest = rng.normal(size=(k, 3))
+        rest /= np.linalg.norm(rest, axis=-1, keepdims=True)
+        target = Rotation.random(random_state=rng).apply(rest) + 0.1 * rng.normal(size=(k, 3))
+        if i % 4 == 2:
+            target = target * [-1.0, 1.0, 1.0]
+        target /= np.linalg.norm(target, axis=-1, keepdims=True)
+        if k == 2:  # a third row of zeros: same fit, one shape for the batch
+            rest, target = np.vstack([rest, np.zeros(3)]), np.vstack([target, np.zeros(3)])
+        out.append((rest, target, Rotation.align_vectors(target[:k], rest[:k])[0].as_matrix()))
+    return [np.stack(x) for x in zip(*out)]
+
+
+def test_procrustes_horn_against_scipy():
+    """The opt-in Horn fit = scipy's Kabsch (align_vectors): float64 to round-off; in float32 its
+    worst error over the problems no larger than the SVD form's (the planar sets are the
+    ill-conditioned ones: ≈ 2e-5 for the SVD)."""
+    rest, target, ref = _fit_cases(np.random.default_rng(8), 64)
+    worst = {}
+    for dtype in (jnp.float64, jnp.float32):
+        for method in ik.KABSCH_METHODS:
+            fit = jax.jit(jax.vmap(lambda a, b, m=method: ik.procrustes_rotation(a, b, method=m)))
+            got = np.asarray(fit(jnp.asarray(rest, dtype), jnp.asarray(target, dtype)), np.float64)
+            worst[method, dtype] = np.abs(got - ref).max()
+    assert worst["horn", jnp.float64] < 1e-10 and worst["svd", jnp.float64] < 1e-10, worst
+    assert worst["horn", jnp.float32] <= max(worst["svd", jnp.float32], 1e-6) < 1e-4, worst
+    with pytest.raises(ValueError, match="method"):
+        ik.procrustes_rotation(rest[0], target[0], method="qr")
+
+
+def test_procrustes_horn_derivative():
+    """The Horn fit's JVP (implicit, of the maximum) = central differences and = autodiff of the
+    SVD form (float64)."""
+    rest, target, _ = _fit_cases(np.random.default_rng(9), 4)
+    rng = np.random.default_rng(10)
+    for a, b in zip(rest, target):
+        a, b = jnp.asarray(a), jnp.asarray(b)
+        db = jnp.asarray(rng.normal(size=b.shape))
+        horn = lambda t: ik.procrustes_rotation(a, t, method="horn")  # noqa: E731
+        svd = lambda t: ik.procrustes_rotation(a, t, method="svd")  # noqa: E731
+        _, d_horn = jax.jvp(horn, (b,), (db,))
+        _, d_svd = jax.jvp(svd, (b,), (db,))
+        h = 1e-6
+        fd = (horn(b + h * db) - horn(b - h * db)) / (2 * h)
+        np.testing.assert_allclose(np.asarray(d_horn), np.asarray(fd), atol=1e-7)
+        np.testing.assert_allclose(np.asarray(d_horn), np.asarray(d_svd), atol=1e-9)
+
+
+def test_ik_with_horn_kabsch_matches_svd(cases, monkeypatch):
+    """The whole IK with ``KABSCH_METHOD = "horn"`` gives the SVD form's rotations (float64)."""
+    c = cases[3]
+    rng = np.random.default_rng(11)
+    joints = jnp.asarray(c["joints"] + 0.03 * rng.normal(size=c["joints"].shape))
+    cs = ik.twist_to_cos_sin(jnp.asarray(rng.uniform(-1, 1, (len(joints), ik.N_TWIST))))
+    ref = jax.jit(jax.vmap(ik.solve_rotations, in_axes=(0, 0, None)))(joints, cs, c["betas"])
+    monkeypatch.setattr(ik, "KABSCH_METHOD", "horn")
+    got = jax.jit(jax.vmap(ik.solve_rotations, in_axes=(0, 0, None)))(joints, cs, c["betas"])
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-10)

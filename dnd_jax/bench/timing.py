@@ -801,6 +801,20 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
 INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
 
 
+def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig) -> dict:
+    """The window at batch 1 with HybrIK's Kabsch fit by Horn's form (``ik.KABSCH_METHOD =
+    "horn"``, opt-in: no cuSOLVER call on a GPU) instead of the SVD, compiled and timed beside the
+    default (``_measure_opt_in``'s figures, or its error)."""
+    from dnd_jax import ik
+
+    before = ik.KABSCH_METHOD
+    ik.KABSCH_METHOD = "horn"
+    try:  # a new function object: jit must trace it afresh with the setting on
+        return _measure_opt_in(lambda *a: window(*a), args, bcfg)
+    finally:
+        ik.KABSCH_METHOD = before
+
+
 def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda fw: None) -> tuple[dict, dict]:
     """``dnd_jax.model.forward_window`` (crops → backbone → nets → rollout, the first window's
     state estimate included) at batch 1 and batched, fwd and (``model_grad``) fwd+bwd in its
@@ -836,6 +850,7 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         if bcfg.profile:
             fwd1["profile"] = prof.profile_calls(lambda: _block(exe(params, crops, boxes, state)))
         fw["batch1"] = {"fwd": fwd1}
+        fw["batch1_opt_in"] = {"horn_kabsch": _window_with_horn_kabsch(window, (params, crops, boxes, state), bcfg)}
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
                 _, o = M.forward_window(p, mcfg, c, b_, K, st, k, train=True, first=first, dtype=dtype)
@@ -1093,6 +1108,10 @@ def _format_model(res: dict) -> str:
                          + (f"fwd+bwd {g['median_ms']:9.3f} ms (compile {g['compile_s']:.1f} s)" if g else "")
                          + f"   params {fw['params']}"
                          + (f"   host {f['dispatch_ms']:.3f} ms" if "dispatch_ms" in f else ""))
+            for name, f in fw.get("batch1_opt_in", {}).items():
+                lines.append(f"  {'':12s} with {name}: " + (f"failed: {f['error']}" if "error" in f else
+                             f"{f['median_ms']:9.3f} ms (compile {f['compile_s']:.1f} s)"
+                             + (f"   host {f['dispatch_ms']:.3f} ms" if "dispatch_ms" in f else "")))
             for r in fw["batched"]["fwd"]:
                 if "stopped" not in r and r["batch"] > 1:
                     lines.append(f"  {'':12s} batch {r['batch']:5d}: {r['per_window_ms']:9.3f} ms/window, "
