@@ -28,8 +28,8 @@ Definitions used here (one frame; callers ``vmap`` over frames):
   ``R = argmin Σ_k |R ô_k − p̂_k|²`` over their unit rest bone directions ``ô_k`` and unit
   target directions ``p̂_k``, by SVD of ``H = Σ_k p̂_k ô_kᵀ = U S Vᵀ``:
   ``R = U diag(1, 1, det(U Vᵀ)) Vᵀ`` (or, opt-in, ``KABSCH_METHOD = "horn"``: Horn's
-  quaternion form with no library call, ``procrustes_rotation``). Their twist angles are not used (the pelvis has none in
-  the 23; φ_9 is ignored).
+  quaternion form with no library call, ``procrustes_rotation``). Their twist angles are not
+  used (the pelvis has none in the 23; φ_9 is ignored).
 
 Swing (single-child joints), in closed form without any axis normalisation, so that it is
 smooth at zero swing: with unit ``t`` (rest) and ``p̂`` (target) and ``k = t × p̂``,
@@ -94,8 +94,9 @@ def twist_rotation(axis, cos_sin):
 # The Kabsch fit's method: "svd" (default, ``jnp.linalg.svd``) or "horn" (opt-in, below). On a
 # GPU the SVD is a cuSOLVER call, which XLA keeps out of its CUDA graphs; in the H100 window's
 # profile each of its two calls is followed by an idle gap of ≈ 0.2 ms (benchmarks/NOTES.md,
-# 2026-12-14). "horn" has no library call; it stays opt-in until the benchmark's
-# "window, with horn Kabsch" row shows its GPU compile and run time beside the SVD's.
+# 2026-12-14). "horn" has no library call; it stays opt-in until the benchmark's window row
+# "with horn_kabsch" (``forward_window.batch1_opt_in``) shows its GPU compile and run time
+# beside the SVD's.
 KABSCH_METHOD = "svd"
 KABSCH_METHODS = ("svd", "horn")
 
