@@ -153,13 +153,11 @@ def _top_eigenvector_sym4(N):
     return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), tiny))
 
 
-def _kabsch_normal(R, H):
-    """At R: P = Rᵀ H symmetrised, G = tr P · I − P, and ``adj(G)``, det G.  The maximiser of
+def _kabsch_normal(P):
+    """From P = Rᵀ H (3, 3): ``adj(G)`` and det G of G = tr P · I − sym(P).  The maximiser of
     tr(Rᵀ H) has P symmetric; G is positive definite at a strict maximum (singular only when
     the fit is not unique: the ô_k all parallel)."""
-    P = rot.matmul3(R.T, H)
-    P = 0.5 * (P + P.T)
-    G = jnp.trace(P) * jnp.eye(3, dtype=H.dtype) - P
+    G = jnp.trace(P) * jnp.eye(3, dtype=P.dtype) - 0.5 * (P + P.T)
     adj = jnp.stack([jnp.cross(G[1], G[2]), jnp.cross(G[2], G[0]), jnp.cross(G[0], G[1])])  # symmetric
     return adj, jnp.sum(G[0] * adj[0])
 
@@ -175,7 +173,7 @@ def _kabsch_horn(H):
     R = rot.quat_to_matrix(_top_eigenvector_sym4(_horn_matrix(H)))
     # Newton on R exp([ω]×): skew(Rᵀ H) = 0 to first order gives (tr P · I − P) ω = axial(P − Pᵀ).
     P = rot.matmul3(R.T, H)
-    adj, det = _kabsch_normal(R, H)
+    adj, det = _kabsch_normal(P)
     det = jnp.where(jnp.abs(det) > jnp.finfo(H.dtype).tiny, det, 1.0)
     return rot.matmul3(R, rot.axis_angle_to_matrix(rot.matvec3(adj, _axial(P - P.T)) / det))
 
@@ -186,7 +184,7 @@ def _kabsch_horn_jvp(primals, tangents):
     # solved by the adjugate (the derivative of the maximum, implicit; no iteration differentiated).
     (H,), (dH,) = primals, tangents
     R = _kabsch_horn(H)
-    adj, det = _kabsch_normal(R, H)
+    adj, det = _kabsch_normal(rot.matmul3(R.T, H))
     X = rot.matmul3(R.T, dH)
     omega = rot.matvec3(adj, _axial(X - X.T)) / det
     return R, rot.matmul3(R, rot.skew(omega))

@@ -54,9 +54,6 @@ def test_json_has_every_figure(result):
     for stage in ("backbone", "dynet_pd"):
         assert "median_ms" in model[stage]["batch1"]["fwd"], stage
     assert "skipped" in model["forward_window"] or "median_ms" in model["forward_window"]["batch1"]["fwd"]
-    if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
-        assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
-        assert "with horn_kabsch" in timing.format_table(res)
     assert "skipped" in model["infer"] or "median_ms" in model["infer"]
     if "median_ms" in model["infer"]:
         lv = model["infer"]["long_video"]
@@ -65,6 +62,9 @@ def test_json_has_every_figure(result):
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
     assert "rollout, batch 1" in table and "peers" in table and "mj_step" in table
+    if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
+        assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
+        assert "with horn_kabsch" in table
     # --profile: a profiler summary of the batch-1 and the largest batched rollout (and of the
     # model window and infer where they ran), each with the runtime's events of 3 calls.
     labels = [label for label, _ in timing._profiled(js)]
