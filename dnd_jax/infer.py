@@ -19,9 +19,12 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
+from collections.abc import Callable
+from typing import NamedTuple
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dnd_jax import checkpoint as ckpt_lib
@@ -146,22 +149,76 @@ def clip_chunks(n_windows: int, sizes=None) -> list[tuple[int, int]]:
     return out
 
 
+# The arrays a ``Motion`` is built from, by its field names: each call's jitted step returns
+# them raveled into one float32 vector, so the host fetches one array per call. On the H100
+# host a fetch costs ≈ 35 µs to enqueue and ≈ 120 µs to wait for, and the 22 leaves of a
+# window's outputs took 2.6 + 0.8 ms per call fetched one by one (``infer``'s profile,
+# benchmarks/NOTES.md); the outputs no Motion field reads are not fetched at all.
+MOTION_OUTPUTS = {
+    "q": lambda o: o.rollout.q, "trans_world": lambda o: o.rollout.q_trans, "R_cam": lambda o: o.rollout.R_cam,
+    "joints_cam": lambda o: o.rollout.joints_cam, "joints_world": lambda o: o.rollout.joints_world,
+    "contact_weight": lambda o: o.rollout.contact_weight, "contact_force": lambda o: o.rollout.contact_force,
+    "contact_force_world": lambda o: o.rollout.contact_force_world,
+    "contact_pos_world": lambda o: o.rollout.contact_pos_world, "torque": lambda o: o.rollout.torque,
+    "q_kin": lambda o: o.q_kin, "contact_prob": lambda o: o.p, "g": lambda o: o.g, "betas": lambda o: o.betas,
+}
+
+
+class _Step(NamedTuple):
+    """A config's compiled step on a chunk of windows (compiled once per chunk size).
+
+    ``tree(*args) → (state, WindowOutputs (n, win, ...))`` is only traced (inside ``packed``,
+    and by ``jax.eval_shape`` for the layout, from the same trace); ``packed(*args) → (state,
+    flat)`` is what runs: flat (N,) float32, the ``MOTION_OUTPUTS`` raveled in order."""
+
+    tree: Callable
+    packed: Callable
+
+    def __call__(self, *args):
+        """→ (state, flat (N,) on the device, layout: [(name, shape)] of flat's pieces)."""
+        out = jax.eval_shape(self.tree, *args)[1]  # the trace ``packed`` made: no retrace
+        layout = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
+        state, flat = self.packed(*args)
+        return state, flat, layout
+
+
+def _make_step(fn) -> _Step:
+    tree = jax.jit(fn)
+
+    def packed(*args):
+        state, out = tree(*args)
+        return state, jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()])
+
+    return _Step(tree, jax.jit(packed))
+
+
+def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:
+    """One call's fetched vector → {name: (n, win, ...) or (n, 10) array}."""
+    sizes = [int(np.prod(shape)) for _, shape in layout]
+    if flat.shape != (sum(sizes),):
+        raise ValueError(f"flat: expected shape ({sum(sizes)},) from the layout, got {flat.shape}")
+    parts = np.split(flat, np.cumsum(sizes)[:-1])
+    return {name: part.reshape(shape) for (name, shape), part in zip(layout, parts)}
+
+
 @functools.lru_cache(maxsize=8)
-def _clip_step(cfg: model_lib.ModelConfig):
-    """The jitted step on a chunk of windows for one config (compiled once per chunk size)."""
+def _clip_step(cfg: model_lib.ModelConfig) -> _Step:
+    """The step on a chunk of windows of crops for one config."""
 
     def step(params, crops, boxes, K, state, first):
         return model_lib.forward_clip(params, cfg, crops, boxes, K, state, first=first)
 
-    return jax.jit(step)
+    return _make_step(step)
 
 
 @functools.lru_cache(maxsize=8)
-def _clip_step_motion(cfg: model_lib.ModelConfig):
+def _clip_step_motion(cfg: model_lib.ModelConfig) -> _Step:
+    """The same on a chunk of windows of q_kin (motion-only mode)."""
+
     def step(params, q_kin, betas, state, first):
         return model_lib.forward_motion_clip(params, cfg, q_kin, betas, state, first=first)
 
-    return jax.jit(step)
+    return _make_step(step)
 
 
 def _to_device(*arrays) -> tuple:
@@ -247,10 +304,10 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
 
 
 def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Motion:
-    """Roll ``run(first window, windows, first, state) → (state, WindowOutputs (n, win, ...))``
+    """Roll ``run(first window, windows, first, state) → (state, flat, layout)`` (``_Step``)
     over the clip's windows in ``clip_chunks``; → Motion."""
     state = _blank_state_on_device()
-    outs = []
+    flats, layouts = [], []
     n_windows = -(-T // win)
     bar = None
     if progress:
@@ -258,26 +315,22 @@ def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Mo
 
         bar = tqdm(total=n_windows, desc="windows", unit="win")
     for w0, n in clip_chunks(n_windows):
-        state, out = run(w0, n, np.asarray(w0 == 0), state)
-        outs.append(out)  # left on the device: the calls are dispatched without waiting
+        state, flat, layout = run(w0, n, np.asarray(w0 == 0), state)
+        flats.append(flat)  # left on the device: the calls are dispatched without waiting
+        layouts.append(layout)
         if bar is not None:
             bar.update(n)
     if bar is not None:
         bar.close()
-    # One transfer of every call's outputs (27 arrays each), not one blocking copy per array:
-    # on a GPU each of those is a synchronisation.
-    outs = jax.device_get(outs)
+    # One transfer of one array per call (MOTION_OUTPUTS); on a GPU each fetch is a wait.
+    outs = [_unpack(f, lay) for f, lay in zip(jax.device_get(flats), layouts)]
     # (n, win, ...) per call → frames (T, ...); the padding at the clip's end dropped.
-    cat = lambda f: np.concatenate([f(o).reshape((-1,) + f(o).shape[2:]) for o in outs], axis=0)[:T]  # noqa: E731
-    r = lambda name: cat(lambda o: getattr(o.rollout, name))  # noqa: E731
-    g = cat(lambda o: o.g)
+    cat = lambda name: np.concatenate([o[name].reshape((-1,) + o[name].shape[2:]) for o in outs], axis=0)[:T]  # noqa: E731
+    g = cat("g")
     return Motion(
-        q=r("q"), q_kin=cat(lambda o: o.q_kin), trans_world=r("q_trans"), R_cam=r("R_cam"),
-        joints_cam=r("joints_cam"), joints_world=r("joints_world"), contact_prob=cat(lambda o: o.p),
-        contact_weight=r("contact_weight"), contact_force=r("contact_force"),
-        contact_force_world=r("contact_force_world"), contact_pos_world=r("contact_pos_world"),
-        torque=r("torque"), gravity_cam=9.81 * g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9),
-        betas=np.concatenate([o.betas for o in outs]).mean(axis=0), valid=np.asarray(valid, bool), fps=float(fps))
+        **{name: cat(name) for name in MOTION_OUTPUTS if name not in ("g", "betas")},
+        gravity_cam=9.81 * g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9),
+        betas=np.concatenate([o["betas"] for o in outs]).mean(axis=0), valid=np.asarray(valid, bool), fps=float(fps))
 
 
 def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_lib.ModelConfig | None = None,

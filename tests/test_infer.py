@@ -12,7 +12,7 @@ import pytest
 
 import dnd_jax
 from dnd_jax import model as model_lib
-from dnd_jax.infer import _clip_step, clip_chunks
+from dnd_jax.infer import _clip_step, _clip_step_motion, clip_chunks
 
 SAMPLE = Path(__file__).resolve().parent.parent / "dnd_jax" / "assets" / "sample"
 CFG = model_lib.ModelConfig.small()
@@ -60,7 +60,7 @@ def test_outputs_shapes_dtypes_finite(motion, clip):
 
 def test_second_call_does_not_recompile(clip, motion):
     frames, fps, K = clip
-    step = _clip_step(CFG)
+    step = _clip_step(CFG).packed
     before = step._cache_size()
     with jax.enable_x64(False):
         again = dnd_jax.infer(frames, _params(), fps=fps, config=CFG, K=K)
@@ -122,6 +122,31 @@ def test_infer_motion_path(clip):
     assert m.q.shape == (20, 75) and np.all(np.isfinite(m.q))
     with pytest.raises(ValueError, match="q_kin"):
         dnd_jax.infer_motion(np.zeros((5, 74)), gt["betas"], _params(), config=CFG)
+
+
+def test_motion_is_the_steps_outputs_fetched_as_one_vector():
+    """``infer`` fetches one vector per call (``MOTION_OUTPUTS`` raveled on the device): every
+    ``Motion`` array is exactly the step's own output of that name, in its frames."""
+    gt = np.load(SAMPLE / "walk_sample_gt.npz")
+    win = CFG.window
+    q, betas = gt["q_cam"][:2 * win].astype(np.float32), gt["betas"].astype(np.float32)
+    with jax.enable_x64(False):
+        m = dnd_jax.infer_motion(q, betas, _params(), fps=30.0, config=CFG)
+        step = _clip_step_motion(CFG)
+        state = model_lib.blank_state()
+        _, out = step.tree(_params(), q.reshape(2, win, -1), np.tile(betas, (2, 1)), state, np.asarray(True))
+    frames = lambda x: np.asarray(x).reshape((2 * win,) + x.shape[2:])  # noqa: E731
+    ro = out.rollout
+    expect = {"q": ro.q, "trans_world": ro.q_trans, "R_cam": ro.R_cam, "joints_cam": ro.joints_cam,
+              "joints_world": ro.joints_world, "contact_weight": ro.contact_weight,
+              "contact_force": ro.contact_force, "contact_force_world": ro.contact_force_world,
+              "contact_pos_world": ro.contact_pos_world, "torque": ro.torque, "q_kin": out.q_kin,
+              "contact_prob": out.p}
+    for name, x in expect.items():
+        np.testing.assert_array_equal(getattr(m, name), frames(x), err_msg=name)
+    g = frames(out.g)
+    np.testing.assert_allclose(m.gravity_cam, 9.81 * g / np.linalg.norm(g, axis=-1, keepdims=True), rtol=1e-6)
+    np.testing.assert_allclose(m.betas, np.asarray(out.betas).mean(axis=0), rtol=1e-6)
 
 
 def test_infer_motion_other_rate_is_resampled_to_the_models():
