@@ -18,8 +18,8 @@ people) or ``"mediapipe"`` (BlazePose, ``dnd_jax.frontends.mediapipe``, the moti
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import NamedTuple
 
 import cv2
