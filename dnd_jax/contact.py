@@ -42,8 +42,8 @@ exactly the 12-variable box QP of ``dnd_jax.boxqp`` (its docstring derives it):
     x* = x' + W⁻¹ Aᵀ y,    A x* = c + S y: the contact points' world velocities.
 
 With the mass metric W⁻¹ Aᵀ = [m_tot M⁻¹ A_qᵀ; A_tᵀ] (A_q, A_t: the q̇ and q̇_trans columns)
-costs one solve with M, which the rollout does together with Eq. 9's (``Minv_AqT``,
-``shares_mass_solve``). S is only positive semidefinite if two rows coincide (two sites on one
+costs one solve with M, which the rollout does together with Eq. 9's (``mass_solve``,
+``shares_mass_solve``, ``linalg.solve_with_gram``). S is only positive semidefinite if two rows coincide (two sites on one
 spot); ``dnd_jax.boxqp`` factorises with a tiny regulariser and refines against S itself.
 ``solver = "admm"`` solves the full 78-variable QP with ``dnd_jax.qp`` instead (Ruiz + ADMM +
 polish): the same solution, kept for comparison.
@@ -161,22 +161,19 @@ def build_qp(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
 def shares_mass_solve(cfg: ContactQPConfig) -> bool:
     """Whether the box solver needs M⁻¹ A_qᵀ (mass metric, ``w_identity = 0``): then a caller that
     solves with M anyway (the rollout's Eq. 9) can solve for these 12 columns in the same pass
-    and hand them to ``project`` (``Minv_AqT``)."""
+    and hand ``project`` the result (``mass_solve``)."""
     return cfg.solver == "box" and cfg.weight == "mass" and cfg.w_identity == 0.0
 
 
-def _metric_inv_rows(A, M, nv, cfg: ContactQPConfig, Minv_AqT=None):
-    """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by a solve with W_q (``Minv_AqT`` when
-    given), the q̇_trans block (a multiple of I₃) by a division (module docstring)."""
+def _metric_inv_rows(A, M, nv, cfg: ContactQPConfig):
+    """W⁻¹ Aᵀ (n, m) without forming W⁻¹: the q̇ block by a solve with W_q, the q̇_trans block
+    (a multiple of I₃) by a division (module docstring)."""
     A_q, A_t = A[:, :nv], A[:, nv:]  # (m, nv), (m, 3)
     m_tot = _total_mass(M, cfg)
     if m_tot is None:
         return A.T
     if cfg.w_identity == 0.0:
-        # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ, reusing Eq. 9's solve when given.
-        if Minv_AqT is None:
-            Minv_AqT = linalg.spd_solve(M, A_q.T)
-        top = m_tot * Minv_AqT
+        top = m_tot * linalg.spd_solve(M, A_q.T)  # W_q = M / m_tot: W_q⁻¹ A_qᵀ = m_tot M⁻¹ A_qᵀ
     else:
         W_q = M / m_tot + cfg.w_identity * jnp.eye(nv, dtype=M.dtype)
         top = linalg.cho_solve(linalg.cholesky(W_q), A_q.T)
@@ -194,29 +191,39 @@ class Projection(NamedTuple):
 
 @physics
 def project(jac_site, height, R_cam, qd, qd_trans, b, dt, M=None,
-            cfg: ContactQPConfig = ContactQPConfig(), Minv_AqT=None) -> Projection:
+            cfg: ContactQPConfig = ContactQPConfig(), mass_solve=None) -> Projection:
     """Main paper Eq. 15 as a QP: (q̇', q̇'_trans) → (q̇*, q̇*_trans, A x*).
 
-    Shapes as ``build_qp``; ``Minv_AqT`` (nv, m), optional, where ``shares_mass_solve(cfg)``:
-    M⁻¹ A_qᵀ, A_q the q̇ columns of ``world_velocity_rows(jac_site, R_cam)`` (rows j·3 + axis),
-    from a solve the caller does anyway (the rollout's Eq. 9), sparing one here. Returns a
+    Shapes as ``build_qp``. ``mass_solve``, optional, where ``shares_mass_solve(cfg)``: a pair
+    (A_q M⁻¹ A_qᵀ (m, m), y ↦ M⁻¹ A_qᵀ y (m,) → (nv,)), A_q the q̇ columns of
+    ``world_velocity_rows(jac_site, R_cam)`` (rows j·3 + axis), from a solve the caller does
+    anyway (the rollout's Eq. 9, ``linalg.solve_with_gram``), sparing one here. Returns a
     ``Projection``."""
     if cfg.solver not in SOLVERS:
         raise ValueError(f"cfg.solver: expected one of {SOLVERS}, got {cfg.solver!r}")
+    if mass_solve is not None and not shares_mass_solve(cfg):
+        raise ValueError("mass_solve: only for the box solver with the mass metric and w_identity = 0 "
+                         f"(shares_mass_solve), got solver {cfg.solver!r}, weight {cfg.weight!r}, "
+                         f"w_identity {cfg.w_identity}")
     nc, _, nv = jac_site.shape
     x0 = jnp.concatenate([qd, qd_trans])  # (n,)
     A = world_velocity_rows(jac_site, R_cam).reshape(nc * 3, nv + N_TRAJ)  # (m, n)
+    lo, hi = (z.reshape(-1) for z in _bounds(height, b, dt, cfg))
     if cfg.solver == "admm":
         Q = _metric(M, nv, jac_site.dtype, cfg)
-        lo, hi = _bounds(height, b, dt, cfg)
-        x = solve_qp(Q, -Q @ x0, A, lo.reshape(-1), hi.reshape(-1), iters=cfg.iters)
+        x = solve_qp(Q, -Q @ x0, A, lo, hi, iters=cfg.iters)
         # x* − x' = W⁻¹ Aᵀ y, so A (x* − x') = S y with S = A W⁻¹ Aᵀ (full row rank A).
         y = jnp.linalg.solve(A @ jnp.linalg.solve(Q, A.T), A @ (x - x0))
+    elif mass_solve is not None:
+        # W⁻¹ Aᵀ = [m_tot M⁻¹ A_qᵀ; A_tᵀ]: S = m_tot A_q M⁻¹ A_qᵀ + A_t A_tᵀ, x* = x' + W⁻¹ Aᵀ y.
+        gram_q, apply_q = mass_solve
+        m_tot, A_t = _total_mass(M, cfg), A[:, nv:]
+        y = solve_box_qp(m_tot * gram_q + A_t @ A_t.T, A @ x0, lo, hi, iters=cfg.box_iters,
+                         kernel=cfg.box_kernel)
+        x = x0 + jnp.concatenate([m_tot * apply_q(y), A_t.T @ y])
     else:
-        WiAt = _metric_inv_rows(A, M, nv, cfg, Minv_AqT)  # (n, m)
-        S = A @ WiAt                                     # (m, m)
-        lo, hi = _bounds(height, b, dt, cfg)
-        y = solve_box_qp(S, A @ x0, lo.reshape(-1), hi.reshape(-1), iters=cfg.box_iters, kernel=cfg.box_kernel)
+        WiAt = _metric_inv_rows(A, M, nv, cfg)  # (n, m)
+        y = solve_box_qp(A @ WiAt, A @ x0, lo, hi, iters=cfg.box_iters, kernel=cfg.box_kernel)
         x = x0 + WiAt @ y
     return Projection(qd=x[:nv], qd_trans=x[nv:], vel_world=(A @ x).reshape(nc, 3), impulse=y.reshape(nc, 3))
 

@@ -8,8 +8,9 @@ One step (camera frame unless marked; DESIGN.md §4):
    ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
    inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
 3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` (Eq. 9; ``linalg.spd_solve``:
-   Cholesky, or on a GPU one Pallas kernel, ``dnd_jax.linalg_pallas``; the same solve also
-   gives the contact QP's M⁻¹ A_qᵀ, ``contact.shares_mass_solve``);
+   Cholesky, or on a GPU one Pallas kernel, ``dnd_jax.linalg_pallas``; the same pass also
+   gives the contact QP's A_q M⁻¹ A_qᵀ and later its update M⁻¹ A_qᵀ y,
+   ``linalg.solve_with_gram``, ``contact.shares_mass_solve``);
 4. camera orientation ``R_cam ← exp(−[ω_ine dt]) R_cam``;
 5. trajectory forward dynamics ``q̈_trans = R_camᵀ (η + ĥ_grf[0:3] − h_g[0:3]) / m`` (Eq. 10,
    world frame; m = total mass by default, the paper's root mass as an option);
@@ -210,14 +211,14 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         inertial = jnp.zeros_like(tau)
     # Camera orientation from ω_ine (the pseudocode's rot_cam + w_ine·dt, exactly).
     R_next = matmul3(so3_exp(-x["omega_ine"] * dt), R_cam)
-    Minv_AqT = None
+    mass_solve = None
     if cfg.mode == "dynamics":
         rhs = tau + h_grf - h_g - h_c + inertial  # Eq. 9
         if cfg.qp and contact.shares_mass_solve(cfg.qp_cfg):
-            # One solve with M for Eq. 9 and the QP's M⁻¹ A_qᵀ (12 more columns).
-            A_q = contact.world_velocity_rows(Qs.jac_site, R_next)[..., :C.NQ].reshape(-1, C.NQ)
-            sol = linalg.spd_solve(Qs.M, jnp.concatenate([rhs[:, None], A_q.T], axis=1), cfg.solve_kernel)
-            qdd, Minv_AqT = sol[:, 0], sol[:, 1:]
+            # One pass with M for Eq. 9 and the QP's A_q M⁻¹ A_qᵀ; its update M⁻¹ A_qᵀ y later.
+            A_qT = contact.world_velocity_rows(Qs.jac_site, R_next)[..., :C.NQ].reshape(-1, C.NQ).T
+            qdd, gram_q, handle = linalg.solve_with_gram(Qs.M, rhs, A_qT, cfg.solve_kernel)
+            mass_solve = (gram_q, lambda y: linalg.apply_inverse(Qs.M, A_qT, handle, y, cfg.solve_kernel))
         else:
             qdd = linalg.spd_solve(Qs.M, rhs, cfg.solve_kernel)
         if implicit:
@@ -239,7 +240,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     if cfg.qp:  # Eq. 15; the projection also returns the points' world velocities A x*
         qd_new, qd_trans_new, vel_world, impulse = contact.project(
             Qs.jac_site, sites_world[:, 2], R_next, qd_new, qd_trans_new, b, dt, Qs.M, cfg.qp_cfg,
-            Minv_AqT=Minv_AqT)
+            mass_solve=mass_solve)
         f_qp = contact.constraint_force(impulse, jnp.sum(Qs.mass), dt)
     else:
         rows = contact.world_velocity_rows(Qs.jac_site, R_next)  # (nc, 3, nv + 3)

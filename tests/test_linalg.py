@@ -237,6 +237,42 @@ def test_large_batches_take_the_library_route(systems, monkeypatch):
         np.testing.assert_allclose(got, w, rtol=0, atol=1e-10 * max(1.0, float(np.abs(w).max())))
 
 
+@pytest.mark.parametrize("max_batch", [None, BATCH - 1])
+def test_solve_with_gram_and_apply_inverse(systems, monkeypatch, max_batch):
+    """(M⁻¹ b, Cᵀ M⁻¹ C) and, from the handle, M⁻¹ C v — values and gradients equal to the
+    same products through ``jnp.linalg.inv``, unbatched and under ``vmap``: by one solve with
+    1 + k columns, and (more systems than ``KERNEL_MAX_BATCH``) by the factor's half solve,
+    whose handle is then L⁻¹ C itself."""
+    A, B, b, _, wx = systems
+    v = jnp.asarray(np.random.default_rng(3).normal(size=(BATCH, K)))
+    monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", max_batch)
+
+    def ours(M, b, C, v):
+        u, G, W = linalg.solve_with_gram(M, b, C)
+        return u, G, linalg.apply_inverse(M, C, W, v)
+
+    def ref(M, b, C, v):
+        Mi = jnp.linalg.inv(M)
+        return Mi @ b, C.T @ Mi @ C, Mi @ C @ v
+
+    loss = lambda f: lambda *a: sum(jnp.sum(jnp.sin(x) * w) for x, w in zip(f(*a), (1.0, wx[:K], 2.0)))  # noqa: E731
+    sym = lambda X: 0.5 * (X + jnp.swapaxes(X, -1, -2))  # noqa: E731  (M is symmetric: its symmetric part)
+    for batched in (False, True):
+        f, r = (jax.vmap(ours), jax.vmap(ref)) if batched else (ours, ref)
+        args = (A, b, B, v) if batched else (A[0], b[0], B[0], v[0])
+        for got, want in zip(f(*args), r(*args)):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        g, gw = (jax.grad(loss(h), argnums=(0, 1, 2, 3))(*args) for h in (f, r))
+        np.testing.assert_allclose(sym(g[0]), sym(gw[0]), rtol=0, atol=1e-11)
+        for got, want in zip(g[1:], gw[1:]):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-11)
+    W = jax.vmap(linalg.solve_with_gram)(A, b, B)[2]
+    L = jnp.linalg.cholesky(A)
+    want_W = jax.vmap(lambda L, C: jax.scipy.linalg.solve_triangular(L, C, lower=True))(L, B) if max_batch else \
+        jax.vmap(jnp.linalg.solve)(A, B)
+    np.testing.assert_allclose(W, want_W, rtol=0, atol=1e-12)
+
+
 def test_spd_solve_bad_arguments_raise():
     with pytest.raises(ValueError, match="kernel: expected one of"):
         linalg.spd_solve(jnp.eye(3), jnp.ones(3), kernel="cusolver")
