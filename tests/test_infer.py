@@ -89,10 +89,14 @@ def test_forward_motion_clip_equals_chained_forward_motion():
     from the last one's final state (the first from the state estimate)."""
     gt = np.load(SAMPLE / "walk_sample_gt.npz")
     win = CFG.window
-    with jax.enable_x64(False):
-        q = jnp.asarray(gt["q_cam"][:3 * win], jnp.float32).reshape(3, win, -1)
-        betas = jnp.asarray(gt["betas"], jnp.float32)
-        params, state, first = _params(), model_lib.blank_state(), jnp.asarray(True)
+    # float64: the two programs round differently, and in float32 a 16-step rollout with contact
+    # QPs amplifies that to ≈ 1e-4 of the root torques' scale (1.8e-4 measured), which would
+    # hide a real difference of that size.
+    with jax.enable_x64(True):
+        q = jnp.asarray(gt["q_cam"][:3 * win], jnp.float64).reshape(3, win, -1)
+        betas = jnp.asarray(gt["betas"], jnp.float64)
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), _params())
+        state, first = model_lib.blank_state(jnp.float64), jnp.asarray(True)
         _, clip_out = jax.jit(lambda q, b: model_lib.forward_motion_clip(
             params, CFG, q, b, state, first=first))(q, jnp.tile(betas, (3, 1)))
         one = jax.jit(lambda q, st, f: model_lib.forward_motion(params, CFG, q, betas, st, first=f))
@@ -101,7 +105,10 @@ def test_forward_motion_clip_equals_chained_forward_motion():
             st, out = one(q[w], st, jnp.asarray(w == 0))
             for name in ("q", "q_trans", "contact_force", "torque"):
                 a, b = np.asarray(getattr(clip_out.rollout, name)[w]), np.asarray(getattr(out.rollout, name))
-                np.testing.assert_allclose(a, b, atol=1e-4 * max(1.0, np.abs(b).max()), err_msg=f"{name}, window {w}")
+                assert a.dtype == np.float64
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * max(1.0, np.abs(b).max()),
+                                           err_msg=f"{name}, window {w}")
+
 
 def test_windows_join_without_a_jump(motion):
     """At each window boundary the frame-to-frame change is no larger than inside the windows."""
