@@ -220,6 +220,32 @@ def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
     assert set(timing._opt_in_settings(cfg)) == {"pallas_solve", "pallas_blocked_solve"}  # auto: the sweep
 
 
+def test_the_shared_factor_is_timed_beside_the_default_above_the_kernel_batch(monkeypatch):
+    """The largest batched row over ``linalg.KERNEL_MAX_BATCH`` windows is timed again with
+    ``linalg.SHARE_FACTOR_ABOVE_BATCH`` flipped, and the default is restored."""
+    from dnd_jax import body as B
+    from dnd_jax import linalg
+
+    bcfg = timing.BenchConfig.quick()
+    mj = timing.template_mj_model()
+    win = timing.stance_window(mj, T=bcfg.T)
+    with jax.enable_x64(True):
+        body = B.load(dtype=jnp.float64)
+        bi, bs = timing.batch_windows(win[0], win[1], 2, seed=1)
+        args = lambda b: (body, timing.to_device(bi, jnp.float64), timing.to_device(bs, jnp.float64))  # noqa: E731
+        rows = [{"batch": 1, "median_ms": 1.0}, {"batch": 2, "median_ms": 2.0}]
+        assert timing._batched_factor_toggle(bcfg.rollout_config(), args, rows, bcfg) == {}  # 2 ≤ 256
+        monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
+        default = linalg.SHARE_FACTOR_ABOVE_BATCH
+        out = timing._batched_factor_toggle(bcfg.rollout_config(), args, rows, bcfg)
+    assert linalg.SHARE_FACTOR_ABOVE_BATCH == default
+    (name, fig), = out.items()
+    assert name == ("unshared_factor" if default else "shared_factor")
+    assert fig["batch"] == 2 and fig["median_ms"] > 0
+    assert fig["frames_per_s"] == pytest.approx(fig["windows_per_s"] * bcfg.T)
+    assert "fwd, " + name in timing._batched_opt_in_lines({"batched_opt_in": out})[0]
+
+
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="contact_mode"):
         timing.BenchConfig(contact_mode="gumbel")

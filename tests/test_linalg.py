@@ -241,11 +241,12 @@ def test_large_batches_take_the_library_route(systems, monkeypatch):
 def test_solve_with_gram_and_apply_inverse(systems, monkeypatch, max_batch):
     """(M⁻¹ b, Cᵀ M⁻¹ C) and, from the handle, M⁻¹ C v — values and gradients equal to the
     same products through ``jnp.linalg.inv``, unbatched and under ``vmap``: by one solve with
-    1 + k columns, and (more systems than ``KERNEL_MAX_BATCH``) by the factor's half solve,
-    whose handle is then L⁻¹ C itself."""
+    1 + k columns, and (more systems than ``KERNEL_MAX_BATCH``, ``SHARE_FACTOR_ABOVE_BATCH``)
+    by the factor's half solve, whose handle is then L⁻¹ C itself."""
     A, B, b, _, wx = systems
     v = jnp.asarray(np.random.default_rng(3).normal(size=(BATCH, K)))
     monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", max_batch)
+    monkeypatch.setattr(linalg, "SHARE_FACTOR_ABOVE_BATCH", True)
 
     def ours(M, b, C, v):
         u, G, W = linalg.solve_with_gram(M, b, C)

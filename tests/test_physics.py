@@ -431,8 +431,9 @@ def test_gpu_settings_change_no_motion(body, solve_kernel):
 
 
 def test_large_batches_share_the_factor_and_keep_each_windows_motion(body, monkeypatch):
-    """Under ``vmap`` over more windows than ``linalg.KERNEL_MAX_BATCH`` (the library route),
-    Eq. 9's solve and the contact QP's share the Cholesky factor's half solve
+    """Under ``vmap`` over more windows than ``linalg.KERNEL_MAX_BATCH`` (the library route), with
+    ``linalg.SHARE_FACTOR_ABOVE_BATCH``, Eq. 9's solve and the contact QP's share the Cholesky
+    factor's half solve
     (``linalg.solve_with_gram``: L⁻¹ C, single-column backward solves): each window's motion
     is the one it has alone (the default program, checked against MuJoCo C and qpsolvers
     around this test)."""
@@ -446,6 +447,7 @@ def test_large_batches_share_the_factor_and_keep_each_windows_motion(body, monke
     batched = jax.vmap(lambda i, s: R.rollout(body, i, s, CFG_QP, key=key))
     default_prog = str(jax.make_jaxpr(batched)(inp, st))
     monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
+    monkeypatch.setattr(linalg, "SHARE_FACTOR_ABOVE_BATCH", True)
     jax.clear_caches()  # the scan's batched body is cached from the trace above
     try:
         shared_prog = str(jax.make_jaxpr(batched)(inp, st))

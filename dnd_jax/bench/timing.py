@@ -464,6 +464,35 @@ def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
     return {name: cfg.replace(solve_kernel=k) for name, k in kernels.items() if k != auto}
 
 
+def _batched_factor_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], rows: list[dict],
+                           bcfg: BenchConfig) -> dict:
+    """The largest batched forward measured over ``linalg.KERNEL_MAX_BATCH`` windows, again with
+    ``linalg.SHARE_FACTOR_ABOVE_BATCH`` flipped: the same run's A/B for that default (the
+    library route with the Cholesky factor's half solve shared by Eq. 9 and the contact QP, or
+    not). {"shared_factor" | "unshared_factor": figures with batch and frames/s}, or {} where
+    no such batch was measured."""
+    from dnd_jax import linalg
+
+    if linalg.KERNEL_MAX_BATCH is None:
+        return {}
+    big = [r["batch"] for r in rows if r.get("batch") and r["batch"] > linalg.KERNEL_MAX_BATCH and "median_ms" in r]
+    if not big:
+        return {}
+    b, before = max(big), linalg.SHARE_FACTOR_ABOVE_BATCH
+    linalg.SHARE_FACTOR_ABOVE_BATCH = not before
+    jax.clear_caches()  # the scan's batched body is cached from the default's trace
+    try:
+        fig = _measure_opt_in(batched(rollout_fn(cfg), False), args(b), bcfg)
+    finally:
+        linalg.SHARE_FACTOR_ABOVE_BATCH = before
+        jax.clear_caches()
+    if "median_ms" in fig:
+        per_call = fig["median_ms"] / 1e3
+        fig.update(batch=b, windows_per_s=b / per_call, frames_per_s=b * bcfg.T / per_call,
+                   per_window_ms=fig["median_ms"] / b)
+    return {"unshared_factor" if before else "shared_factor": fig}
+
+
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
                   ) -> tuple[dict, dict]:
     """Our rollout at ``bcfg.dtype``: batch-1 latency and the batched sweep, forward first
@@ -509,6 +538,9 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             "fwd": sweep(lambda b: batched(rollout_fn(cfg), False), args, bcfg.batch_sizes, bcfg,
                          bcfg.T, batch1=fwd1, profile=bcfg.profile),
         }
+        toggle = _batched_factor_toggle(cfg, args, out["batched"]["fwd"], bcfg)
+        if toggle:
+            out["batched_opt_in"] = toggle
         if save is not None:
             save(out)
         if bcfg.grad:
@@ -983,6 +1015,18 @@ def _fmt_ms(fig: dict) -> str:
     return f"{fig['median_ms']:9.3f} {fig['p90_ms']:9.3f}{host}"
 
 
+def _batched_opt_in_lines(ro: dict) -> list[str]:
+    """The batched table's lines for ``ro["batched_opt_in"]`` (``_batched_factor_toggle``)."""
+    lines = []
+    for name, r in ro.get("batched_opt_in", {}).items():
+        if "error" in r:
+            lines.append(f"  {'fwd, ' + name:18s} failed: {r['error']}")
+            continue
+        lines.append(f"  {'fwd, ' + name:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
+                     f"{r['per_window_ms']:10.4f} {r['windows_per_s']:10.1f} {r['frames_per_s']:11.0f}")
+    return lines
+
+
 def format_table(res: dict) -> str:
     """A short text summary of ``run``'s result."""
     env = res["environment"]
@@ -1029,6 +1073,7 @@ def format_table(res: dict) -> str:
                 continue
             lines.append(f"  {key:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
                          f"{r['per_window_ms']:10.4f} {r['windows_per_s']:10.1f} {r['frames_per_s']:11.0f}")
+    lines += _batched_opt_in_lines(ro)
     lines += ["", f"{'peers (same window, CPU)':26s} {'check':>6s} {'max|Δq|':>9s} {'tol':>7s} "
               f"{'ms/window':>10s} {'ours ms':>8s} {'peer/ours':>9s}"]
     for name in PEER_NAMES:
