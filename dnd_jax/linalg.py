@@ -315,8 +315,9 @@ def _apply_primal():
 
     @primal.def_vmap
     def _rule(axis_size, in_batched, M, W, v):
-        # W is batched exactly when ``solve_with_gram`` ran under this vmap (it is its output),
-        # so its rule made the same choice from the same axis size.
+        # W is batched when ``solve_with_gram`` ran under this vmap (it is its output), so its
+        # rule made the same choice from the same axis size (both are called in one step, under
+        # the same vmaps; an apply vmapped on its own over an unbatched W takes W = M⁻¹ C).
         factored = in_batched[1] and _shares_factor(axis_size)
         M, W, v = _broadcast(axis_size, in_batched, M, W, v)
         if factored:  # W = L⁻¹ C: M⁻¹ C v = L⁻ᵀ (W v), with the factor of the same M (XLA's CSE)
@@ -375,11 +376,14 @@ def solve_with_gram(M, b, C, kernel: str = "auto"):
     W (n, k)), W a handle for ``apply_inverse(M, C, W, v) = M⁻¹ C v`` after a later step (the
     contact QP's update after its solve).
 
-    W = M⁻¹ C by ``spd_solve``'s route (one solve with 1 + k columns); under ``vmap`` over more
-    than ``KERNEL_MAX_BATCH`` systems (``SHARE_FACTOR_ABOVE_BATCH``), W = L⁻¹ C with M = L Lᵀ:
-    one forward solve with 1 + k columns, Cᵀ M⁻¹ C = Wᵀ W, and single-column backward solves
-    for M⁻¹ b and in ``apply_inverse`` (where XLA's CSE reuses the factor). W carries no
-    derivative of its own: ``apply_inverse`` differentiates through M and C."""
+    By default W = M⁻¹ C, from one ``spd_solve`` with 1 + k columns, differentiated by JAX
+    through it. With ``SHARE_FACTOR_ABOVE_BATCH`` (read when traced; ``apply_inverse`` must be
+    traced under the same setting), custom VJPs, and under ``vmap`` over more than
+    ``KERNEL_MAX_BATCH`` systems W = L⁻¹ C with M = L Lᵀ: one forward solve with 1 + k
+    columns, Cᵀ M⁻¹ C = Wᵀ W, and single-column backward solves for M⁻¹ b and in
+    ``apply_inverse`` (where XLA's CSE reuses the factor); W then carries no derivative of its
+    own (``apply_inverse`` differentiates through M and C), and the reverse pass costs one
+    more solve than the default's."""
     _check("M", M, (2,))
     _check("b", b, (1,))
     _check("C", C, (2,))
@@ -388,9 +392,14 @@ def solve_with_gram(M, b, C, kernel: str = "auto"):
     if M.shape != (n, n) or b.shape != (n,) or C.shape[0] != n:
         raise ValueError(f"M, b, C: expected (n, n), (n,), (n, k), got {M.shape}, {b.shape}, {C.shape}")
     dtype = jnp.result_type(M, b, C)
-    return _solve_with_gram(kernel, M.astype(dtype), b.astype(dtype), C.astype(dtype))
+    M, b, C = M.astype(dtype), b.astype(dtype), C.astype(dtype)
+    if not SHARE_FACTOR_ABOVE_BATCH:
+        return _gram_by_solve(kernel, M, b, C)
+    return _solve_with_gram(kernel, M, b, C)
 
 
 def apply_inverse(M, C, W, v, kernel: str = "auto"):
     """M⁻¹ C v (n,) from ``solve_with_gram(M, b, C)``'s handle W (n, k), v (k,)."""
+    if not SHARE_FACTOR_ABOVE_BATCH:
+        return W @ v  # W = M⁻¹ C
     return _apply_inverse(kernel, M, C, W, v)

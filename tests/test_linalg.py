@@ -237,16 +237,17 @@ def test_large_batches_take_the_library_route(systems, monkeypatch):
         np.testing.assert_allclose(got, w, rtol=0, atol=1e-10 * max(1.0, float(np.abs(w).max())))
 
 
-@pytest.mark.parametrize("max_batch", [None, BATCH - 1])
-def test_solve_with_gram_and_apply_inverse(systems, monkeypatch, max_batch):
+@pytest.mark.parametrize("share, max_batch", [(False, BATCH - 1), (True, None), (True, BATCH - 1)])
+def test_solve_with_gram_and_apply_inverse(systems, monkeypatch, share, max_batch):
     """(M⁻¹ b, Cᵀ M⁻¹ C) and, from the handle, M⁻¹ C v — values and gradients equal to the
     same products through ``jnp.linalg.inv``, unbatched and under ``vmap``: by one solve with
-    1 + k columns, and (more systems than ``KERNEL_MAX_BATCH``, ``SHARE_FACTOR_ABOVE_BATCH``)
-    by the factor's half solve, whose handle is then L⁻¹ C itself."""
+    1 + k columns (JAX's derivatives, or with ``SHARE_FACTOR_ABOVE_BATCH`` the custom VJPs),
+    and with it over more systems than ``KERNEL_MAX_BATCH`` by the factor's half solve, whose
+    handle is then L⁻¹ C itself."""
     A, B, b, _, wx = systems
     v = jnp.asarray(np.random.default_rng(3).normal(size=(BATCH, K)))
     monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", max_batch)
-    monkeypatch.setattr(linalg, "SHARE_FACTOR_ABOVE_BATCH", True)
+    monkeypatch.setattr(linalg, "SHARE_FACTOR_ABOVE_BATCH", share)
 
     def ours(M, b, C, v):
         u, G, W = linalg.solve_with_gram(M, b, C)
@@ -269,7 +270,7 @@ def test_solve_with_gram_and_apply_inverse(systems, monkeypatch, max_batch):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-11)
     W = jax.vmap(linalg.solve_with_gram)(A, b, B)[2]
     L = jnp.linalg.cholesky(A)
-    want_W = jax.vmap(lambda L, C: jax.scipy.linalg.solve_triangular(L, C, lower=True))(L, B) if max_batch else \
+    want_W = jax.vmap(lambda L, C: jax.scipy.linalg.solve_triangular(L, C, lower=True))(L, B) if share and max_batch else \
         jax.vmap(jnp.linalg.solve)(A, B)
     np.testing.assert_allclose(W, want_W, rtol=0, atol=1e-12)
 
