@@ -433,10 +433,9 @@ def test_gpu_settings_change_no_motion(body, solve_kernel):
 def test_large_batches_share_the_factor_and_keep_each_windows_motion(body, monkeypatch):
     """Under ``vmap`` over more windows than ``linalg.KERNEL_MAX_BATCH`` (the library route), with
     ``linalg.SHARE_FACTOR_ABOVE_BATCH``, Eq. 9's solve and the contact QP's share the Cholesky
-    factor's half solve
-    (``linalg.solve_with_gram``: L⁻¹ C, single-column backward solves): each window's motion
-    is the one it has alone (the default program, checked against MuJoCo C and qpsolvers
-    around this test)."""
+    factor's half solve (``linalg.solve_with_gram``: L⁻¹ C, single-column backward solves):
+    each window's motion is the one it has alone (the default program, checked against
+    MuJoCo C and qpsolvers around this test)."""
     from dnd_jax import linalg
 
     ins = [_walk_inputs(body, np.random.default_rng(seed)) for seed in (5, 6)]
@@ -455,7 +454,7 @@ def test_large_batches_share_the_factor_and_keep_each_windows_motion(body, monke
     finally:
         monkeypatch.undo()
         jax.clear_caches()  # no later test may reuse this program
-    # the factor path: a second factorisation of the same M (merged by XLA's CSE)
+    # the factor path: a second factorisation of the same M (on a GPU, XLA's CSE should merge the two)
     assert shared_prog.count("cholesky") > default_prog.count("cholesky")
     for w in range(2):
         for name in ("q", "q_trans", "qd", "constraint_force_world"):
