@@ -173,13 +173,16 @@ class _Step(NamedTuple):
 
     tree: Callable
     packed: Callable
+    layouts: dict  # the layout per shapes and dtypes of the arguments after params
 
-    def __call__(self, *args):
+    def __call__(self, params, *args):
         """→ (state, flat (N,) on the device, layout: [(name, shape)] of flat's pieces)."""
-        out = jax.eval_shape(self.tree, *args)[1]  # the trace ``packed`` made: no retrace
-        layout = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
-        state, flat = self.packed(*args)
-        return state, flat, layout
+        key = tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(args))
+        if key not in self.layouts:  # eval_shape costs ≈ 0.7 ms of host time a call (the CPU): once
+            out = jax.eval_shape(self.tree, params, *args)[1]  # the trace ``packed`` made: no retrace
+            self.layouts[key] = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
+        state, flat = self.packed(params, *args)
+        return state, flat, self.layouts[key]
 
 
 def _make_step(fn) -> _Step:
@@ -189,7 +192,7 @@ def _make_step(fn) -> _Step:
         state, out = tree(*args)
         return state, jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()])
 
-    return _Step(tree, jax.jit(packed))
+    return _Step(tree, jax.jit(packed), {})
 
 
 def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:

@@ -194,6 +194,11 @@ def _kernel_call(route: str, M, B):
     return fn(_sym(M), B, interpret=route.startswith("interpret"))
 
 
+def _broadcast(axis_size, in_batched, *xs):
+    """A custom_vmap rule's arguments, each with the batch axis (unbatched ones broadcast)."""
+    return tuple(x if bt else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, bt in zip(xs, in_batched))
+
+
 @functools.lru_cache(maxsize=4)
 def _kernel_primal(route: str):
     """The kernel's solve, with a batching rule that picks the route by the batch's size."""
@@ -204,7 +209,7 @@ def _kernel_primal(route: str):
 
     @primal.def_vmap
     def _rule(axis_size, in_batched, M, B):
-        M, B = (x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip((M, B), in_batched))
+        M, B = _broadcast(axis_size, in_batched, M, B)
         if KERNEL_MAX_BATCH is not None and axis_size > KERNEL_MAX_BATCH:
             return jax.vmap(lambda M, B: cho_solve(cholesky(M), B))(M, B), True
         return jax.vmap(functools.partial(_kernel_call, route))(M, B), True
@@ -286,10 +291,6 @@ def _gram_by_factor(M, b, C):
     Z = _lower(L, jnp.concatenate([b[:, None], C], axis=1))
     W = Z[:, 1:]
     return _lower_t(L, Z[:, :1])[:, 0], W.T @ W, W
-
-
-def _broadcast(axis_size, in_batched, *xs):
-    return tuple(x if bt else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, bt in zip(xs, in_batched))
 
 
 @functools.lru_cache(maxsize=8)

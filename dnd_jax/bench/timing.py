@@ -338,6 +338,13 @@ def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = 
     return out, compiled
 
 
+def _add_rates(fig: dict, b: int, frames_per_window: int) -> None:
+    """A batched figure's batch, windows/s, frames/s and ms per window, from its median."""
+    per_call = fig["median_ms"] / 1e3
+    fig.update(batch=b, windows_per_s=b / per_call, frames_per_s=b * frames_per_window / per_call,
+               per_window_ms=fig["median_ms"] / b)
+
+
 def sweep(make_fn: Callable[[int], Callable], make_args: Callable[[int], tuple], sizes, bcfg: BenchConfig,
           frames_per_window: int, batch1: dict | None = None, profile: bool = False) -> list[dict]:
     """Batched figures for each B in ``sizes`` until a call exceeds ``max_call_s`` or memory
@@ -357,10 +364,9 @@ def sweep(make_fn: Callable[[int], Callable], make_args: Callable[[int], tuple],
                     rows.append({"batch": b, "stopped": f"out of memory: {str(e).splitlines()[0][:200]}"})
                     break
                 raise
-        per_call = fig["median_ms"] / 1e3
-        fig.update(batch=b, windows_per_s=b / per_call, frames_per_s=b * frames_per_window / per_call,
-                   per_window_ms=fig["median_ms"] / b)
+        _add_rates(fig, b, frames_per_window)
         rows.append(fig)
+        per_call = fig["median_ms"] / 1e3
         if per_call > bcfg.max_call_s:
             rows.append({"batch": None, "stopped": f"one call took {per_call:.2f} s > max_call_s = {bcfg.max_call_s}"})
             break
@@ -487,9 +493,7 @@ def _batched_factor_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], r
         linalg.SHARE_FACTOR_ABOVE_BATCH = before
         jax.clear_caches()
     if "median_ms" in fig:
-        per_call = fig["median_ms"] / 1e3
-        fig.update(batch=b, windows_per_s=b / per_call, frames_per_s=b * bcfg.T / per_call,
-                   per_window_ms=fig["median_ms"] / b)
+        _add_rates(fig, b, bcfg.T)
     return {"unshared_factor" if before else "shared_factor": fig}
 
 
@@ -1022,9 +1026,14 @@ def _batched_opt_in_lines(ro: dict) -> list[str]:
         if "error" in r:
             lines.append(f"  {'fwd, ' + name:18s} failed: {r['error']}")
             continue
-        lines.append(f"  {'fwd, ' + name:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
-                     f"{r['per_window_ms']:10.4f} {r['windows_per_s']:10.1f} {r['frames_per_s']:11.0f}")
+        lines.append(_batched_row("fwd, " + name, r))
     return lines
+
+
+def _batched_row(label: str, r: dict) -> str:
+    """One row of the batched table."""
+    return (f"  {label:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
+            f"{r['per_window_ms']:10.4f} {r['windows_per_s']:10.1f} {r['frames_per_s']:11.0f}")
 
 
 def format_table(res: dict) -> str:
@@ -1071,8 +1080,7 @@ def format_table(res: dict) -> str:
             if "stopped" in r:
                 lines.append(f"  {key:18s} stopped: {r['stopped']}")
                 continue
-            lines.append(f"  {key:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
-                         f"{r['per_window_ms']:10.4f} {r['windows_per_s']:10.1f} {r['frames_per_s']:11.0f}")
+            lines.append(_batched_row(key, r))
     lines += _batched_opt_in_lines(ro)
     lines += ["", f"{'peers (same window, CPU)':26s} {'check':>6s} {'max|Δq|':>9s} {'tol':>7s} "
               f"{'ms/window':>10s} {'ours ms':>8s} {'peer/ours':>9s}"]
