@@ -258,9 +258,10 @@ def spd_solve(M, B, kernel: str = "auto"):
 # Whether, under vmap over more than KERNEL_MAX_BATCH systems (the library route),
 # ``solve_with_gram`` and ``apply_inverse`` share the Cholesky factor's half solve instead of
 # forming M⁻¹ C: one forward solve with 13 columns and two single-column backward solves
-# instead of two 13-column solves (benchmarks/NOTES.md, outlook: the batched rollout). Off
-# until a GPU run measures it: the benchmark times its largest batch over KERNEL_MAX_BATCH
-# with it beside the default (``rollout.batched_opt_in.shared_factor``).
+# instead of two 13-column solves (benchmarks/NOTES.md, outlook: the batched rollout). Off:
+# measured slower on an H200 (2.04 against 2.07 M frames/s at 16 384 windows, same run). The
+# benchmark keeps timing its largest batch over KERNEL_MAX_BATCH with it beside the default
+# (``rollout.batched_opt_in.shared_factor``), so an H100 run can decide again.
 SHARE_FACTOR_ABOVE_BATCH = False
 
 
