@@ -23,8 +23,16 @@ from experiments import benchmark
 
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
+    """The quick run, with ``xla_options`` answering as on a GPU (its options compile on the CPU
+    too, without effect), so the graph-loops A/Bs that run only on a GPU are exercised."""
+    from dnd_jax import xla_options
+
+    real = xla_options.compiler_options
     out = tmp_path_factory.mktemp("bench") / "quick.json"
-    res = benchmark.main(["--quick", "--profile", "--out", str(out)])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.delenv("XLA_FLAGS", raising=False)
+        mp.setattr(xla_options, "compiler_options", lambda backend=None, graph_loops=None: real("gpu", graph_loops))
+        res = benchmark.main(["--quick", "--profile", "--out", str(out)])
     return res, json.loads(out.read_text())
 
 
@@ -58,6 +66,16 @@ def test_json_has_every_figure(result):
     if "median_ms" in model["infer"]:
         lv = model["infer"]["long_video"]
         assert lv["video"][0] == lv["windows"] * 4 and lv["per_window_ms"] == pytest.approx(lv["median_ms"] / lv["windows"])
+        (name, flipped), = model["infer"]["opt_in"].items()  # GRAPH_LOOPS flipped, same run
+        assert name in ("graph_loops", "no_graph_loops") and flipped["long_video"]["per_window_ms"] > 0
+        assert "with " + name in res_table(js)
+    assert ro["batch1_opt_in"]["graph_loops"]["median_ms"] > 0
+    if "median_ms" in model["forward_window"].get("batch1", {}).get("fwd", {}):
+        assert model["forward_window"]["batch1_opt_in"]["graph_loops"]["median_ms"] > 0
+
+
+def res_table(js):
+    return timing.format_table(js)
     floor = js["peers"]["mujoco_c_mj_step_floor"]
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
@@ -184,6 +202,8 @@ def test_a_failing_opt_in_kernel_is_recorded_not_raised():
     assert "not finite" in timing._measure_opt_in(lambda x: x / 0.0 * 0.0, x, bcfg)["error"]
     fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg)
     assert "error" not in fig and fig["median_ms"] > 0
+    bad = {"xla_gpu_enable_command_buffer": "FUSION,LOOPS"}  # XLA knows no such command type
+    assert "not a valid enum value" in timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, compiler_options=bad)["error"]
 
 
 def test_backend_settings_name_their_same_run_baselines():

@@ -27,6 +27,11 @@ Method
 - **Profile** (``profile``, off unless asked): after their timing, the batch-1 and the largest
   batched rollout, the model window and ``infer`` are called three more times under JAX's
   profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
+- **Same-run A/Bs on a GPU**: the kernels and settings "auto" leaves off (Eq. 9's other Pallas
+  kernels, the Horn Kabsch, the shared Cholesky factor above the kernel batch) and
+  ``xla_options.GRAPH_LOOPS`` (the batch-1 rollout and the model window compiled with loops in
+  the CUDA graphs, ``infer`` with the setting flipped) are timed beside the default, so each
+  default is decided on one card in one process; a setting that fails is recorded, not raised.
 - **Memory**: XLA's own accounting of each executable (argument, output, temporary bytes) and,
   where the device reports it (GPUs), ``memory_stats()['peak_bytes_in_use']`` after each stage.
 """
@@ -49,6 +54,7 @@ import numpy as np
 from dnd_jax import body as B
 from dnd_jax import constants as C
 from dnd_jax import rollout as R
+from dnd_jax import xla_options
 from dnd_jax.rotations import euler_to_matrix, matrix_to_euler
 
 from dnd_jax.bench import peers
@@ -319,10 +325,12 @@ def _is_oom(err: Exception) -> bool:
     return "RESOURCE_EXHAUSTED" in s or "Out of memory" in s or "out of memory" in s
 
 
-def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = None) -> tuple[dict, Callable]:
-    """Trace, compile and time ``jit(fn)(*args)`` (module docstring).  → (figures, compiled)."""
+def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = None,
+            compiler_options: dict | None = None) -> tuple[dict, Callable]:
+    """Trace, compile (with XLA's ``compiler_options``, default none) and time ``jit(fn)(*args)``
+    (module docstring).  → (figures, compiled)."""
     t0 = time.perf_counter()
-    lowered = jax.jit(fn).lower(*args)
+    lowered = jax.jit(fn, compiler_options=compiler_options or None).lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
@@ -443,12 +451,12 @@ def _finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
-    """``measure``'s figures for an opt-in kernel, or ``{"error": …}`` where it fails to compile
-    or run (an experimental kernel must not cost the rest of the run) or its motion is not
-    finite (then its figures are dropped)."""
+def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig, compiler_options: dict | None = None) -> dict:
+    """``measure``'s figures for an opt-in kernel or compiler option, or ``{"error": …}`` where
+    it fails to compile or run (an experimental setting must not cost the rest of the run) or
+    its motion is not finite (then its figures are dropped)."""
     try:
-        fig, compiled = measure(fn, args, bcfg)
+        fig, compiled = measure(fn, args, bcfg, compiler_options=compiler_options)
         finite = _finite(compiled(*args))
     except Exception as e:  # noqa: BLE001 — recorded, not hidden
         return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
@@ -529,6 +537,12 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
         if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
             out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg)
                                     for name, c in opt_in.items()}
+        loops = xla_options.compiler_options(graph_loops=True)
+        if loops:  # the scan's trips inside the CUDA graph (xla_options.GRAPH_LOOPS)
+            if save is not None:  # what is done, should the opt-in take the process down
+                save(out)
+            out.setdefault("batch1_opt_in", {})["graph_loops"] = _measure_opt_in(
+                rollout_fn(cfg), (body, inputs, init), bcfg, compiler_options=loops)
         cache: dict[int, tuple] = {}
 
         def args(b):
@@ -816,7 +830,7 @@ def bench_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda part: N
         res["dynet_pd"]["params"] = _count((p_dyn, p_pd))
         save(res)
     res["forward_window"], res["infer"] = _bench_full_model(
-        bcfg, save=lambda fw: save({**res, "forward_window": fw}))
+        bcfg, save=lambda fw, inf=None: save({**res, "forward_window": fw, **({"infer": inf} if inf else {})}))
     return res
 
 
@@ -851,12 +865,14 @@ def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig) -
         ik.KABSCH_METHOD = before
 
 
-def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda fw: None) -> tuple[dict, dict]:
+def _bench_full_model(bcfg: BenchConfig, save: Callable[..., None] = lambda fw, inf=None: None) -> tuple[dict, dict]:
     """``dnd_jax.model.forward_window`` (crops → backbone → nets → rollout, the first window's
     state estimate included) at batch 1 and batched, fwd and (``model_grad``) fwd+bwd in its
     training mode, and ``dnd_jax.infer`` end to end on a one-window video and on an
     ``INFER_LONG_WINDOWS``-window one (host work — crops, padding, transfers — included).
-    Guarded: each is skipped, with its reason, if the model is not there."""
+    Guarded: each is skipped, with its reason, if the model is not there. ``save(fw, inf)`` gets
+    what is done before each opt-in and after each stage (an opt-in that kills the process
+    leaves the default's figures)."""
     try:
         from dnd_jax import model as M
         from dnd_jax.infer import infer as infer_fn
@@ -886,7 +902,12 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         if bcfg.profile:
             fwd1["profile"] = prof.profile_calls(lambda: _block(exe(params, crops, boxes, state)))
         fw["batch1"] = {"fwd": fwd1}
+        save(fw)
         fw["batch1_opt_in"] = {"horn_kabsch": _window_with_horn_kabsch(window, (params, crops, boxes, state), bcfg)}
+        loops = xla_options.compiler_options(graph_loops=True)
+        if loops:  # the scan's and the GRU's trips inside the CUDA graph (xla_options.GRAPH_LOOPS)
+            fw["batch1_opt_in"]["graph_loops"] = _measure_opt_in(window, (params, crops, boxes, state), bcfg,
+                                                                 compiler_options=loops)
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
                 _, o = M.forward_window(p, mcfg, c, b_, K, st, k, train=True, first=first, dtype=dtype)
@@ -904,24 +925,43 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
 
         video = np.asarray(rng.integers(0, 256, size=(T, H, W, 3)), np.uint8)
         p32 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), params)  # infer runs float32
-        run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(video, p32, config=mcfg)))
-        t0 = time.perf_counter()
-        run()
-        first_s = time.perf_counter() - t0
-        tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
-                        warmup=bcfg.warmup)
-        inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s, **tm.to_dict()}
-        if bcfg.profile:
-            inf["profile"] = prof.profile_calls(run)
-        # A longer clip: its windows are chained (each starts from the last one's state) but
-        # dispatched without waiting, so the host's work per window overlaps the device's.
-        long_video = np.concatenate([video] * INFER_LONG_WINDOWS, axis=0)
-        run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(long_video, p32, config=mcfg)))
-        tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
-                        warmup=bcfg.warmup)
-        inf["long_video"] = {"video": list(long_video.shape), "windows": INFER_LONG_WINDOWS, **tm.to_dict(),
-                             "per_window_ms": tm.to_dict()["median_ms"] / INFER_LONG_WINDOWS}
+        inf = _infer_figures(infer_fn, video, p32, mcfg, bcfg, profile=bcfg.profile)
+        save(fw, inf)
+        if xla_options.compiler_options(graph_loops=True):  # a GPU: the same with the setting flipped
+            before = xla_options.GRAPH_LOOPS
+            xla_options.GRAPH_LOOPS = not before
+            try:
+                inf["opt_in"] = {"no_graph_loops" if before else "graph_loops":
+                                 _infer_figures(infer_fn, video, p32, mcfg, bcfg, profile=False)}
+            except Exception as e:  # noqa: BLE001 — recorded, not hidden (as _measure_opt_in)
+                inf["opt_in"] = {"no_graph_loops" if before else "graph_loops":
+                                 {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}}
+            finally:
+                xla_options.GRAPH_LOOPS = before
     return fw, inf
+
+
+def _infer_figures(infer_fn: Callable, video: np.ndarray, params, mcfg, bcfg: BenchConfig, profile: bool) -> dict:
+    """``infer`` end to end on ``video`` (one window; first call, then timed) and on the same
+    video repeated ``INFER_LONG_WINDOWS`` times (per window), with the current settings."""
+    run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(video, params, config=mcfg)))
+    t0 = time.perf_counter()
+    run()
+    first_s = time.perf_counter() - t0
+    tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
+                    warmup=bcfg.warmup)
+    inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s, **tm.to_dict()}
+    if profile:
+        inf["profile"] = prof.profile_calls(run)
+    # A longer clip: its windows are chained (each starts from the last one's state) but
+    # dispatched without waiting, so the host's work per window overlaps the device's.
+    long_video = np.concatenate([video] * INFER_LONG_WINDOWS, axis=0)
+    run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(long_video, params, config=mcfg)))
+    tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
+                    warmup=bcfg.warmup)
+    inf["long_video"] = {"video": list(long_video.shape), "windows": INFER_LONG_WINDOWS, **tm.to_dict(),
+                         "per_window_ms": tm.to_dict()["median_ms"] / INFER_LONG_WINDOWS}
+    return inf
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1179,6 +1219,10 @@ def _format_model(res: dict) -> str:
             if lv:
                 lines.append(f"  {'':12s} {lv['per_window_ms']:9.3f} ms per window of a {lv['video'][0]}-frame video "
                              f"({lv['median_ms']:.1f} ms for its {lv['windows']} windows)")
+            for name, f in inf.get("opt_in", {}).items():
+                lines.append(f"  {'':12s} with {name}: " + (f"failed: {f['error']}" if "error" in f else
+                             f"{f['median_ms']:9.3f} ms (p90 {f['p90_ms']:.3f}; first call {f['first_call_s']:.1f} s), "
+                             f"{f['long_video']['per_window_ms']:.3f} ms per window of the long video"))
     return "\n".join(lines)
 
 
