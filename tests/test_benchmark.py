@@ -71,7 +71,8 @@ def test_json_has_every_figure(result):
         assert "with " + name in res_table(js)
     assert ro["batch1_opt_in"]["graph_loops"]["median_ms"] > 0
     if "median_ms" in model["forward_window"].get("batch1", {}).get("fwd", {}):
-        assert model["forward_window"]["batch1_opt_in"]["graph_loops"]["median_ms"] > 0
+        for name in ("graph_loops", "horn_kabsch+graph_loops"):
+            assert model["forward_window"]["batch1_opt_in"][name]["median_ms"] > 0, name
 
 
 def res_table(js):

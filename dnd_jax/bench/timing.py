@@ -851,16 +851,18 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
 INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
 
 
-def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig) -> dict:
+def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig,
+                             compiler_options: dict | None = None) -> dict:
     """The window at batch 1 with HybrIK's Kabsch fit by Horn's form (``ik.KABSCH_METHOD =
-    "horn"``, opt-in: no cuSOLVER call on a GPU) instead of the SVD, compiled and timed beside the
-    default (``_measure_opt_in``'s figures, or its error)."""
+    "horn"``, opt-in: no cuSOLVER call on a GPU) instead of the SVD, compiled (with
+    ``compiler_options``) and timed beside the default (``_measure_opt_in``'s figures, or its
+    error)."""
     from dnd_jax import ik
 
     before = ik.KABSCH_METHOD
     ik.KABSCH_METHOD = "horn"
     try:  # a new function object: jit must trace it afresh with the setting on
-        return _measure_opt_in(lambda *a: window(*a), args, bcfg)
+        return _measure_opt_in(lambda *a: window(*a), args, bcfg, compiler_options=compiler_options)
     finally:
         ik.KABSCH_METHOD = before
 
@@ -908,6 +910,9 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[..., None] = lambda fw, 
         if loops:  # the scan's and the GRU's trips inside the CUDA graph (xla_options.GRAPH_LOOPS)
             fw["batch1_opt_in"]["graph_loops"] = _measure_opt_in(window, (params, crops, boxes, state), bcfg,
                                                                  compiler_options=loops)
+            # and with no cuSOLVER call left to split the graph
+            fw["batch1_opt_in"]["horn_kabsch+graph_loops"] = _window_with_horn_kabsch(
+                window, (params, crops, boxes, state), bcfg, compiler_options=loops)
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
                 _, o = M.forward_window(p, mcfg, c, b_, K, st, k, train=True, first=first, dtype=dtype)
