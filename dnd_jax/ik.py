@@ -94,9 +94,10 @@ def twist_rotation(axis, cos_sin):
 # The Kabsch fit's method: "svd" (default, ``jnp.linalg.svd``) or "horn" (opt-in, below). On a
 # GPU the SVD is a cuSOLVER call, which XLA keeps out of its CUDA graphs; in the H100 window's
 # profile each of its two calls is followed by an idle gap of ≈ 0.2 ms (benchmarks/NOTES.md,
-# 2026-12-14). "horn" has no library call, but it stays opt-in: on an H200 the window with
-# it ran 4.31 against the SVD's 4.39 ms (p90 4.46 / 4.48), within the noise (the benchmark's
-# window row "with horn_kabsch", ``forward_window.batch1_opt_in``, times it in every run).
+# 2026-12-14). "horn" has no library call, but it stays opt-in: the window with it ran 4.31
+# against the SVD's 4.39 ms on an H200 (p90 4.46 / 4.48) and 3.72 against 3.70 ms on an H100
+# (p90 3.84 / 3.76), same runs: no gain beyond the noise (the benchmark's window row "with
+# horn_kabsch", ``forward_window.batch1_opt_in``, times it in every run).
 KABSCH_METHOD = "svd"
 KABSCH_METHODS = ("svd", "horn")
 

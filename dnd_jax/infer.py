@@ -29,7 +29,6 @@ import numpy as np
 
 from dnd_jax import checkpoint as ckpt_lib
 from dnd_jax import model as model_lib
-from dnd_jax import xla_options
 from dnd_jax.motion import Motion
 from dnd_jax.nets.backbone import crop_affine
 
@@ -186,15 +185,14 @@ class _Step(NamedTuple):
         return state, flat, self.layouts[key]
 
 
-def _make_step(fn, graph_loops: bool) -> _Step:
-    """``fn``'s ``_Step``, compiled with ``xla_options.compiler_options(graph_loops=...)``."""
+def _make_step(fn) -> _Step:
     tree = jax.jit(fn)
 
     def packed(*args):
         state, out = tree(*args)
         return state, jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()])
 
-    return _Step(tree, xla_options.jit(packed, graph_loops=graph_loops), {})
+    return _Step(tree, jax.jit(packed), {})
 
 
 def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:
@@ -206,31 +204,24 @@ def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:
     return {name: part.reshape(shape) for (name, shape), part in zip(layout, parts)}
 
 
-def _clip_step(cfg: model_lib.ModelConfig) -> _Step:
-    """The step on a chunk of windows of crops for one config (and the current
-    ``xla_options.GRAPH_LOOPS``)."""
-    return _crops_step(cfg, xla_options.GRAPH_LOOPS)
-
-
-def _clip_step_motion(cfg: model_lib.ModelConfig) -> _Step:
-    """The same on a chunk of windows of q_kin (motion-only mode)."""
-    return _motion_step(cfg, xla_options.GRAPH_LOOPS)
-
-
 @functools.lru_cache(maxsize=8)
-def _crops_step(cfg: model_lib.ModelConfig, graph_loops: bool) -> _Step:
+def _clip_step(cfg: model_lib.ModelConfig) -> _Step:
+    """The step on a chunk of windows of crops for one config."""
+
     def step(params, crops, boxes, K, state, first):
         return model_lib.forward_clip(params, cfg, crops, boxes, K, state, first=first)
 
-    return _make_step(step, graph_loops)
+    return _make_step(step)
 
 
 @functools.lru_cache(maxsize=8)
-def _motion_step(cfg: model_lib.ModelConfig, graph_loops: bool) -> _Step:
+def _clip_step_motion(cfg: model_lib.ModelConfig) -> _Step:
+    """The same on a chunk of windows of q_kin (motion-only mode)."""
+
     def step(params, q_kin, betas, state, first):
         return model_lib.forward_motion_clip(params, cfg, q_kin, betas, state, first=first)
 
-    return _make_step(step, graph_loops)
+    return _make_step(step)
 
 
 def _to_device(*arrays) -> tuple:

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
-__all__ = ["SOLVE_KERNELS", "cho_solve", "cholesky", "resolve_solve_kernel", "spd_solve"]
+__all__ = ["SOLVE_KERNELS", "cho_solve", "cholesky", "resolve_solve_kernel", "solve_with_gram", "spd_solve"]
 
 SOLVE_KERNELS = ("auto", "xla", "pallas", "interpret", "pallas_blocked", "interpret_blocked", "pallas_sweep",
                  "interpret_sweep")
@@ -255,137 +255,15 @@ def spd_solve(M, B, kernel: str = "auto"):
     return X[:, 0] if B.ndim == 1 else X
 
 
-# Whether, under vmap over more than KERNEL_MAX_BATCH systems (the library route),
-# ``solve_with_gram`` and ``apply_inverse`` share the Cholesky factor's half solve instead of
-# forming M⁻¹ C: one forward solve with 13 columns and two single-column backward solves
-# instead of two 13-column solves (benchmarks/NOTES.md, outlook: the batched rollout). Off:
-# measured slower on an H200 (2.04 against 2.07 M frames/s at 16 384 windows, same run). The
-# benchmark keeps timing its largest batch over KERNEL_MAX_BATCH with it beside the default
-# (``rollout.batched_opt_in.shared_factor``), so an H100 run can decide again.
-SHARE_FACTOR_ABOVE_BATCH = False
-
-
-def _shares_factor(axis_size: int) -> bool:
-    return SHARE_FACTOR_ABOVE_BATCH and KERNEL_MAX_BATCH is not None and axis_size > KERNEL_MAX_BATCH
-
-
-def _lower(L, B):
-    """L⁻¹ B, one system (the CPU-safe call under vmap, module docstring)."""
-    return _lower_solve(L, B) if _sequential() else solve_triangular(L, B, lower=True)
-
-
-def _lower_t(L, B):
-    """L⁻ᵀ B, one system."""
-    return _lower_t_solve(L, B) if _sequential() else solve_triangular(L, B, lower=True, trans=1)
-
-
-def _gram_by_solve(kernel: str, M, b, C):
-    """One system by ``spd_solve``'s route: (M⁻¹ b, Cᵀ M⁻¹ C, W = M⁻¹ C)."""
-    X = spd_solve(M, jnp.concatenate([b[:, None], C], axis=1), kernel)
-    return X[:, 0], C.T @ X[:, 1:], X[:, 1:]
-
-
-def _gram_by_factor(M, b, C):
-    """One system by M = L Lᵀ: (M⁻¹ b, Zᵀ Z, W = Z = L⁻¹ C) — one forward solve with 1 + k
-    columns and one backward solve with a single column."""
-    L = cholesky(M)
-    Z = _lower(L, jnp.concatenate([b[:, None], C], axis=1))
-    W = Z[:, 1:]
-    return _lower_t(L, Z[:, :1])[:, 0], W.T @ W, W
-
-
-@functools.lru_cache(maxsize=8)
-def _gram_primal(kernel: str):
-    @jax.custom_batching.custom_vmap
-    def primal(M, b, C):
-        return _gram_by_solve(kernel, M, b, C)
-
-    @primal.def_vmap
-    def _rule(axis_size, in_batched, M, b, C):
-        M, b, C = _broadcast(axis_size, in_batched, M, b, C)
-        fn = _gram_by_factor if _shares_factor(axis_size) else functools.partial(_gram_by_solve, kernel)
-        return jax.vmap(fn)(M, b, C), (True, True, True)
-
-    return primal
-
-
-@functools.lru_cache(maxsize=1)
-def _apply_primal():
-    @jax.custom_batching.custom_vmap
-    def primal(M, W, v):
-        return W @ v
-
-    @primal.def_vmap
-    def _rule(axis_size, in_batched, M, W, v):
-        # W is batched when ``solve_with_gram`` ran under this vmap (it is its output), so its
-        # rule made the same choice from the same axis size (both are called in one step, under
-        # the same vmaps; an apply vmapped on its own over an unbatched W takes W = M⁻¹ C).
-        factored = in_batched[1] and _shares_factor(axis_size)
-        M, W, v = _broadcast(axis_size, in_batched, M, W, v)
-        if factored:  # W = L⁻¹ C: M⁻¹ C v = L⁻ᵀ (W v), with the factor of the same M (XLA's CSE)
-            return jax.vmap(lambda M, W, v: _lower_t(cholesky(M), (W @ v)[:, None])[:, 0])(M, W, v), True
-        return jax.vmap(lambda M, W, v: W @ v)(M, W, v), True
-
-    return primal
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _solve_with_gram(kernel, M, b, C):
-    return _gram_primal(kernel)(M, b, C)
-
-
-def _solve_with_gram_fwd(kernel, M, b, C):
-    u, G, W = _solve_with_gram(kernel, M, b, C)
-    return (u, G, W), (M, C, u)
-
-
-def _solve_with_gram_bwd(kernel, res, cts):
-    # u = M⁻¹ b, G = Cᵀ M⁻¹ C; W carries no derivative (``apply_inverse`` differentiates
-    # through M and C itself): b̄ = M⁻¹ ū, C̄ = X (Ḡ + Ḡᵀ), M̄ = −sym(b̄ uᵀ + X Ḡ Xᵀ), X = M⁻¹ C.
-    M, C, u = res
-    u_bar, G_bar, _ = cts
-    Y = spd_solve(M, jnp.concatenate([u_bar[:, None], C], axis=1), kernel)
-    b_bar, X = Y[:, 0], Y[:, 1:]
-    M_bar = -_sym(jnp.outer(b_bar, u) + X @ G_bar @ X.T)
-    return M_bar, b_bar, X @ (G_bar + G_bar.T)
-
-
-_solve_with_gram.defvjp(_solve_with_gram_fwd, _solve_with_gram_bwd)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _apply_inverse(kernel, M, C, W, v):
-    return _apply_primal()(M, W, v)
-
-
-def _apply_inverse_fwd(kernel, M, C, W, v):
-    o = _apply_inverse(kernel, M, C, W, v)
-    return o, (M, C, W, v, o)
-
-
-def _apply_inverse_bwd(kernel, res, o_bar):
-    # o = M⁻¹ C v: p = M⁻¹ ō, v̄ = Cᵀ p, C̄ = p vᵀ, M̄ = −sym(p oᵀ); W: none (above).
-    M, C, W, v, o = res
-    p = spd_solve(M, o_bar, kernel)
-    return -_sym(jnp.outer(p, o)), jnp.outer(p, v), jnp.zeros_like(W), C.T @ p
-
-
-_apply_inverse.defvjp(_apply_inverse_fwd, _apply_inverse_bwd)
-
-
 def solve_with_gram(M, b, C, kernel: str = "auto"):
     """For a symmetric positive definite M (n, n), b (n,), C (n, k): (M⁻¹ b, Cᵀ M⁻¹ C (k, k),
-    W (n, k)), W a handle for ``apply_inverse(M, C, W, v) = M⁻¹ C v`` after a later step (the
-    contact QP's update after its solve).
+    X = M⁻¹ C (n, k)) from one ``spd_solve`` with 1 + k columns (Eq. 9's q̈ and the contact QP's
+    A_q M⁻¹ A_qᵀ in one pass; X y is the QP's update M⁻¹ A_qᵀ y), differentiated by JAX
+    through it.
 
-    By default W = M⁻¹ C, from one ``spd_solve`` with 1 + k columns, differentiated by JAX
-    through it. With ``SHARE_FACTOR_ABOVE_BATCH`` (read when traced; ``apply_inverse`` must be
-    traced under the same setting), custom VJPs, and under ``vmap`` over more than
-    ``KERNEL_MAX_BATCH`` systems W = L⁻¹ C with M = L Lᵀ: one forward solve with 1 + k
-    columns, Cᵀ M⁻¹ C = Wᵀ W, and single-column backward solves for M⁻¹ b and in
-    ``apply_inverse`` (where XLA's CSE reuses the factor); W then carries no derivative of its
-    own (``apply_inverse`` differentiates through M and C), and the reverse pass costs one
-    more solve than the default's."""
+    (A variant that shared the Cholesky factor's half solve above the kernel batch — L⁻¹ C, Wᵀ W,
+    single-column backward solves — was measured slower on an H200 and an H100, same runs, and
+    removed: benchmarks/NOTES.md.)"""
     _check("M", M, (2,))
     _check("b", b, (1,))
     _check("C", C, (2,))
@@ -394,14 +272,5 @@ def solve_with_gram(M, b, C, kernel: str = "auto"):
     if M.shape != (n, n) or b.shape != (n,) or C.shape[0] != n:
         raise ValueError(f"M, b, C: expected (n, n), (n,), (n, k), got {M.shape}, {b.shape}, {C.shape}")
     dtype = jnp.result_type(M, b, C)
-    M, b, C = M.astype(dtype), b.astype(dtype), C.astype(dtype)
-    if not SHARE_FACTOR_ABOVE_BATCH:
-        return _gram_by_solve(kernel, M, b, C)
-    return _solve_with_gram(kernel, M, b, C)
-
-
-def apply_inverse(M, C, W, v, kernel: str = "auto"):
-    """M⁻¹ C v (n,) from ``solve_with_gram(M, b, C)``'s handle W (n, k), v (k,)."""
-    if not SHARE_FACTOR_ABOVE_BATCH:
-        return W @ v  # W = M⁻¹ C
-    return _apply_inverse(kernel, M, C, W, v)
+    X = spd_solve(M.astype(dtype), jnp.concatenate([b.astype(dtype)[:, None], C.astype(dtype)], axis=1), kernel)
+    return X[:, 0], C.astype(dtype).T @ X[:, 1:], X[:, 1:]

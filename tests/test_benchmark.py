@@ -23,16 +23,8 @@ from experiments import benchmark
 
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
-    """The quick run, with ``xla_options`` answering as on a GPU (its options compile on the CPU
-    too, without effect), so the graph-loops A/Bs that run only on a GPU are exercised."""
-    from dnd_jax import xla_options
-
-    real = xla_options.compiler_options
     out = tmp_path_factory.mktemp("bench") / "quick.json"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.delenv("XLA_FLAGS", raising=False)
-        mp.setattr(xla_options, "compiler_options", lambda backend=None, graph_loops=None: real("gpu", graph_loops))
-        res = benchmark.main(["--quick", "--profile", "--out", str(out)])
+    res = benchmark.main(["--quick", "--profile", "--out", str(out)])
     return res, json.loads(out.read_text())
 
 
@@ -66,17 +58,6 @@ def test_json_has_every_figure(result):
     if "median_ms" in model["infer"]:
         lv = model["infer"]["long_video"]
         assert lv["video"][0] == lv["windows"] * 4 and lv["per_window_ms"] == pytest.approx(lv["median_ms"] / lv["windows"])
-        (name, flipped), = model["infer"]["opt_in"].items()  # GRAPH_LOOPS flipped, same run
-        assert name in ("graph_loops", "no_graph_loops") and flipped["long_video"]["per_window_ms"] > 0
-        assert "with " + name in res_table(js)
-    assert ro["batch1_opt_in"]["graph_loops"]["median_ms"] > 0
-    if "median_ms" in model["forward_window"].get("batch1", {}).get("fwd", {}):
-        for name in ("graph_loops", "horn_kabsch+graph_loops"):
-            assert model["forward_window"]["batch1_opt_in"][name]["median_ms"] > 0, name
-
-
-def res_table(js):
-    return timing.format_table(js)
     floor = js["peers"]["mujoco_c_mj_step_floor"]
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
@@ -203,8 +184,6 @@ def test_a_failing_opt_in_kernel_is_recorded_not_raised():
     assert "not finite" in timing._measure_opt_in(lambda x: x / 0.0 * 0.0, x, bcfg)["error"]
     fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg)
     assert "error" not in fig and fig["median_ms"] > 0
-    bad = {"xla_gpu_enable_command_buffer": "FUSION,LOOPS"}  # XLA knows no such command type
-    assert "not a valid enum value" in timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, compiler_options=bad)["error"]
 
 
 def test_backend_settings_name_their_same_run_baselines():
@@ -239,32 +218,6 @@ def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
     assert timing._opt_in_settings(cfg, jnp.float64) == {}
     monkeypatch.setattr(linalg, "AUTO_KERNEL_ON_GPU", True)
     assert set(timing._opt_in_settings(cfg)) == {"pallas_solve", "pallas_blocked_solve"}  # auto: the sweep
-
-
-def test_the_shared_factor_is_timed_beside_the_default_above_the_kernel_batch(monkeypatch):
-    """The largest batched row over ``linalg.KERNEL_MAX_BATCH`` windows is timed again with
-    ``linalg.SHARE_FACTOR_ABOVE_BATCH`` flipped, and the default is restored."""
-    from dnd_jax import body as B
-    from dnd_jax import linalg
-
-    bcfg = timing.BenchConfig.quick()
-    mj = timing.template_mj_model()
-    win = timing.stance_window(mj, T=bcfg.T)
-    with jax.enable_x64(True):
-        body = B.load(dtype=jnp.float64)
-        bi, bs = timing.batch_windows(win[0], win[1], 2, seed=1)
-        args = lambda b: (body, timing.to_device(bi, jnp.float64), timing.to_device(bs, jnp.float64))  # noqa: E731
-        rows = [{"batch": 1, "median_ms": 1.0}, {"batch": 2, "median_ms": 2.0}]
-        assert timing._batched_factor_toggle(bcfg.rollout_config(), args, rows, bcfg) == {}  # 2 ≤ 256
-        monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
-        default = linalg.SHARE_FACTOR_ABOVE_BATCH
-        out = timing._batched_factor_toggle(bcfg.rollout_config(), args, rows, bcfg)
-    assert linalg.SHARE_FACTOR_ABOVE_BATCH == default
-    (name, fig), = out.items()
-    assert name == ("unshared_factor" if default else "shared_factor")
-    assert fig["batch"] == 2 and fig["median_ms"] > 0
-    assert fig["frames_per_s"] == pytest.approx(fig["windows_per_s"] * bcfg.T)
-    assert "fwd, " + name in timing._batched_opt_in_lines({"batched_opt_in": out})[0]
 
 
 def test_bad_config_raises():

@@ -237,42 +237,28 @@ def test_large_batches_take_the_library_route(systems, monkeypatch):
         np.testing.assert_allclose(got, w, rtol=0, atol=1e-10 * max(1.0, float(np.abs(w).max())))
 
 
-@pytest.mark.parametrize("share, max_batch", [(False, BATCH - 1), (True, None), (True, BATCH - 1)])
-def test_solve_with_gram_and_apply_inverse(systems, monkeypatch, share, max_batch):
-    """(M⁻¹ b, Cᵀ M⁻¹ C) and, from the handle, M⁻¹ C v — values and gradients equal to the
-    same products through ``jnp.linalg.inv``, unbatched and under ``vmap``: by one solve with
-    1 + k columns (JAX's derivatives, or with ``SHARE_FACTOR_ABOVE_BATCH`` the custom VJPs),
-    and with it over more systems than ``KERNEL_MAX_BATCH`` by the factor's half solve, whose
-    handle is then L⁻¹ C itself."""
+def test_solve_with_gram(systems):
+    """(M⁻¹ b, Cᵀ M⁻¹ C, M⁻¹ C) — values and gradients equal to the same products through
+    ``jnp.linalg.inv``, unbatched and under ``vmap``."""
     A, B, b, _, wx = systems
-    v = jnp.asarray(np.random.default_rng(3).normal(size=(BATCH, K)))
-    monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", max_batch)
-    monkeypatch.setattr(linalg, "SHARE_FACTOR_ABOVE_BATCH", share)
 
-    def ours(M, b, C, v):
-        u, G, W = linalg.solve_with_gram(M, b, C)
-        return u, G, linalg.apply_inverse(M, C, W, v)
-
-    def ref(M, b, C, v):
+    def ref(M, b, C):
         Mi = jnp.linalg.inv(M)
-        return Mi @ b, C.T @ Mi @ C, Mi @ C @ v
+        return Mi @ b, C.T @ Mi @ C, Mi @ C
 
     loss = lambda f: lambda *a: sum(jnp.sum(jnp.sin(x) * w) for x, w in zip(f(*a), (1.0, wx[:K], 2.0)))  # noqa: E731
     sym = lambda X: 0.5 * (X + jnp.swapaxes(X, -1, -2))  # noqa: E731  (M is symmetric: its symmetric part)
     for batched in (False, True):
-        f, r = (jax.vmap(ours), jax.vmap(ref)) if batched else (ours, ref)
-        args = (A, b, B, v) if batched else (A[0], b[0], B[0], v[0])
+        f, r = (jax.vmap(linalg.solve_with_gram), jax.vmap(ref)) if batched else (linalg.solve_with_gram, ref)
+        args = (A, b, B) if batched else (A[0], b[0], B[0])
         for got, want in zip(f(*args), r(*args)):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-        g, gw = (jax.grad(loss(h), argnums=(0, 1, 2, 3))(*args) for h in (f, r))
+        g, gw = (jax.grad(loss(h), argnums=(0, 1, 2))(*args) for h in (f, r))
         np.testing.assert_allclose(sym(g[0]), sym(gw[0]), rtol=0, atol=1e-11)
         for got, want in zip(g[1:], gw[1:]):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-11)
-    W = jax.vmap(linalg.solve_with_gram)(A, b, B)[2]
-    L = jnp.linalg.cholesky(A)
-    want_W = jax.vmap(lambda L, C: jax.scipy.linalg.solve_triangular(L, C, lower=True))(L, B) if share and max_batch else \
-        jax.vmap(jnp.linalg.solve)(A, B)
-    np.testing.assert_allclose(W, want_W, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="M, b, C: expected"):
+        linalg.solve_with_gram(A[0], b[0][:-1], B[0])
 
 
 def test_spd_solve_bad_arguments_raise():

@@ -430,39 +430,6 @@ def test_gpu_settings_change_no_motion(body, solve_kernel):
                                rtol=1e-8, atol=1e-8)
 
 
-def test_large_batches_share_the_factor_and_keep_each_windows_motion(body, monkeypatch):
-    """Under ``vmap`` over more windows than ``linalg.KERNEL_MAX_BATCH`` (the library route), with
-    ``linalg.SHARE_FACTOR_ABOVE_BATCH``, Eq. 9's solve and the contact QP's share the Cholesky
-    factor's half solve (``linalg.solve_with_gram``: L⁻¹ C, single-column backward solves):
-    each window's motion is the one it has alone (the default program, checked against
-    MuJoCo C and qpsolvers around this test)."""
-    from dnd_jax import linalg
-
-    ins = [_walk_inputs(body, np.random.default_rng(seed)) for seed in (5, 6)]
-    key = jax.random.PRNGKey(1)
-    alone = [_run(CFG_QP)(body, i, s, key)[1] for i, s in ins]
-    stack = lambda *xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    inp, st = stack(*[i for i, _ in ins]), stack(*[s for _, s in ins])
-    batched = jax.vmap(lambda i, s: R.rollout(body, i, s, CFG_QP, key=key))
-    default_prog = str(jax.make_jaxpr(batched)(inp, st))
-    monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
-    monkeypatch.setattr(linalg, "SHARE_FACTOR_ABOVE_BATCH", True)
-    jax.clear_caches()  # the scan's batched body is cached from the trace above
-    try:
-        shared_prog = str(jax.make_jaxpr(batched)(inp, st))
-        _, out = jax.jit(batched)(inp, st)
-    finally:
-        monkeypatch.undo()
-        jax.clear_caches()  # no later test may reuse this program
-    # the factor path: a second factorisation of the same M (on a GPU, XLA's CSE should merge the two)
-    assert shared_prog.count("cholesky") > default_prog.count("cholesky")
-    for w in range(2):
-        for name in ("q", "q_trans", "qd", "constraint_force_world"):
-            want = np.asarray(getattr(alone[w], name))
-            np.testing.assert_allclose(np.asarray(getattr(out, name))[w], want, rtol=0,
-                                       atol=1e-9 * max(1.0, np.abs(want).max()), err_msg=f"{name}, window {w}")
-
-
 def test_rollout_gradient_finite_and_matches_fd(body):
     """∂loss/∂(every input) through a 16-frame rollout with QP and Gumbel contacts: finite, and
     equal to central finite differences along random directions (float64)."""

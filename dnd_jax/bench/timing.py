@@ -27,11 +27,9 @@ Method
 - **Profile** (``profile``, off unless asked): after their timing, the batch-1 and the largest
   batched rollout, the model window and ``infer`` are called three more times under JAX's
   profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
-- **Same-run A/Bs on a GPU**: the kernels and settings "auto" leaves off (Eq. 9's other Pallas
-  kernels, the Horn Kabsch, the shared Cholesky factor above the kernel batch) and
-  ``xla_options.GRAPH_LOOPS`` (the batch-1 rollout and the model window compiled with loops in
-  the CUDA graphs, ``infer`` with the setting flipped) are timed beside the default, so each
-  default is decided on one card in one process; a setting that fails is recorded, not raised.
+- **Same-run A/Bs on a GPU**: the kernels "auto" leaves off (Eq. 9's other Pallas kernels, the
+  Horn Kabsch) are timed at batch 1 beside the default, so each default is decided on one card
+  in one process; a kernel that fails is recorded, not raised.
 - **Memory**: XLA's own accounting of each executable (argument, output, temporary bytes) and,
   where the device reports it (GPUs), ``memory_stats()['peak_bytes_in_use']`` after each stage.
 """
@@ -54,7 +52,6 @@ import numpy as np
 from dnd_jax import body as B
 from dnd_jax import constants as C
 from dnd_jax import rollout as R
-from dnd_jax import xla_options
 from dnd_jax.rotations import euler_to_matrix, matrix_to_euler
 
 from dnd_jax.bench import peers
@@ -325,12 +322,10 @@ def _is_oom(err: Exception) -> bool:
     return "RESOURCE_EXHAUSTED" in s or "Out of memory" in s or "out of memory" in s
 
 
-def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = None,
-            compiler_options: dict | None = None) -> tuple[dict, Callable]:
-    """Trace, compile (with XLA's ``compiler_options``, default none) and time ``jit(fn)(*args)``
-    (module docstring).  → (figures, compiled)."""
+def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = None) -> tuple[dict, Callable]:
+    """Trace, compile and time ``jit(fn)(*args)`` (module docstring).  → (figures, compiled)."""
     t0 = time.perf_counter()
-    lowered = jax.jit(fn, compiler_options=compiler_options or None).lower(*args)
+    lowered = jax.jit(fn).lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
@@ -451,12 +446,12 @@ def _finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig, compiler_options: dict | None = None) -> dict:
-    """``measure``'s figures for an opt-in kernel or compiler option, or ``{"error": …}`` where
-    it fails to compile or run (an experimental setting must not cost the rest of the run) or
-    its motion is not finite (then its figures are dropped)."""
+def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
+    """``measure``'s figures for an opt-in kernel, or ``{"error": …}`` where it fails to compile
+    or run (an experimental kernel must not cost the rest of the run) or its motion is not
+    finite (then its figures are dropped)."""
     try:
-        fig, compiled = measure(fn, args, bcfg, compiler_options=compiler_options)
+        fig, compiled = measure(fn, args, bcfg)
         finite = _finite(compiled(*args))
     except Exception as e:  # noqa: BLE001 — recorded, not hidden
         return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
@@ -476,33 +471,6 @@ def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
     auto = linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype)
     kernels = {"pallas_solve": "pallas", "pallas_blocked_solve": "pallas_blocked", "pallas_sweep_solve": "pallas_sweep"}
     return {name: cfg.replace(solve_kernel=k) for name, k in kernels.items() if k != auto}
-
-
-def _batched_factor_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], rows: list[dict],
-                           bcfg: BenchConfig) -> dict:
-    """The largest batched forward measured over ``linalg.KERNEL_MAX_BATCH`` windows, again with
-    ``linalg.SHARE_FACTOR_ABOVE_BATCH`` flipped: the same run's A/B for that default (the
-    library route with the Cholesky factor's half solve shared by Eq. 9 and the contact QP, or
-    not). {"shared_factor" | "unshared_factor": figures with batch and frames/s}, or {} where
-    no such batch was measured."""
-    from dnd_jax import linalg
-
-    if linalg.KERNEL_MAX_BATCH is None:
-        return {}
-    big = [r["batch"] for r in rows if r.get("batch") and r["batch"] > linalg.KERNEL_MAX_BATCH and "median_ms" in r]
-    if not big:
-        return {}
-    b, before = max(big), linalg.SHARE_FACTOR_ABOVE_BATCH
-    linalg.SHARE_FACTOR_ABOVE_BATCH = not before
-    jax.clear_caches()  # the scan's batched body is cached from the default's trace
-    try:
-        fig = _measure_opt_in(batched(rollout_fn(cfg), False), args(b), bcfg)
-    finally:
-        linalg.SHARE_FACTOR_ABOVE_BATCH = before
-        jax.clear_caches()
-    if "median_ms" in fig:
-        _add_rates(fig, b, bcfg.T)
-    return {"unshared_factor" if before else "shared_factor": fig}
 
 
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
@@ -537,12 +505,6 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
         if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
             out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg)
                                     for name, c in opt_in.items()}
-        loops = xla_options.compiler_options(graph_loops=True)
-        if loops:  # the scan's trips inside the CUDA graph (xla_options.GRAPH_LOOPS)
-            if save is not None:  # what is done, should the opt-in take the process down
-                save(out)
-            out.setdefault("batch1_opt_in", {})["graph_loops"] = _measure_opt_in(
-                rollout_fn(cfg), (body, inputs, init), bcfg, compiler_options=loops)
         cache: dict[int, tuple] = {}
 
         def args(b):
@@ -556,9 +518,6 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             "fwd": sweep(lambda b: batched(rollout_fn(cfg), False), args, bcfg.batch_sizes, bcfg,
                          bcfg.T, batch1=fwd1, profile=bcfg.profile),
         }
-        toggle = _batched_factor_toggle(cfg, args, out["batched"]["fwd"], bcfg)
-        if toggle:
-            out["batched_opt_in"] = toggle
         if save is not None:
             save(out)
         if bcfg.grad:
@@ -830,7 +789,7 @@ def bench_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda part: N
         res["dynet_pd"]["params"] = _count((p_dyn, p_pd))
         save(res)
     res["forward_window"], res["infer"] = _bench_full_model(
-        bcfg, save=lambda fw, inf=None: save({**res, "forward_window": fw, **({"infer": inf} if inf else {})}))
+        bcfg, save=lambda fw: save({**res, "forward_window": fw}))
     return res
 
 
@@ -851,30 +810,28 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
 INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
 
 
-def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig,
-                             compiler_options: dict | None = None) -> dict:
+def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig) -> dict:
     """The window at batch 1 with HybrIK's Kabsch fit by Horn's form (``ik.KABSCH_METHOD =
-    "horn"``, opt-in: no cuSOLVER call on a GPU) instead of the SVD, compiled (with
-    ``compiler_options``) and timed beside the default (``_measure_opt_in``'s figures, or its
-    error)."""
+    "horn"``, opt-in: no cuSOLVER call on a GPU) instead of the SVD, compiled and timed beside the
+    default (``_measure_opt_in``'s figures, or its error)."""
     from dnd_jax import ik
 
     before = ik.KABSCH_METHOD
     ik.KABSCH_METHOD = "horn"
     try:  # a new function object: jit must trace it afresh with the setting on
-        return _measure_opt_in(lambda *a: window(*a), args, bcfg, compiler_options=compiler_options)
+        return _measure_opt_in(lambda *a: window(*a), args, bcfg)
     finally:
         ik.KABSCH_METHOD = before
 
 
-def _bench_full_model(bcfg: BenchConfig, save: Callable[..., None] = lambda fw, inf=None: None) -> tuple[dict, dict]:
+def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda fw: None) -> tuple[dict, dict]:
     """``dnd_jax.model.forward_window`` (crops → backbone → nets → rollout, the first window's
     state estimate included) at batch 1 and batched, fwd and (``model_grad``) fwd+bwd in its
     training mode, and ``dnd_jax.infer`` end to end on a one-window video and on an
     ``INFER_LONG_WINDOWS``-window one (host work — crops, padding, transfers — included).
-    Guarded: each is skipped, with its reason, if the model is not there. ``save(fw, inf)`` gets
-    what is done before each opt-in and after each stage (an opt-in that kills the process
-    leaves the default's figures)."""
+    Guarded: each is skipped, with its reason, if the model is not there. ``save(fw)`` gets what
+    is done before the opt-in and after each stage (an opt-in that kills the process leaves the
+    default's figures)."""
     try:
         from dnd_jax import model as M
         from dnd_jax.infer import infer as infer_fn
@@ -906,13 +863,6 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[..., None] = lambda fw, 
         fw["batch1"] = {"fwd": fwd1}
         save(fw)
         fw["batch1_opt_in"] = {"horn_kabsch": _window_with_horn_kabsch(window, (params, crops, boxes, state), bcfg)}
-        loops = xla_options.compiler_options(graph_loops=True)
-        if loops:  # the scan's and the GRU's trips inside the CUDA graph (xla_options.GRAPH_LOOPS)
-            fw["batch1_opt_in"]["graph_loops"] = _measure_opt_in(window, (params, crops, boxes, state), bcfg,
-                                                                 compiler_options=loops)
-            # and with no cuSOLVER call left to split the graph
-            fw["batch1_opt_in"]["horn_kabsch+graph_loops"] = _window_with_horn_kabsch(
-                window, (params, crops, boxes, state), bcfg, compiler_options=loops)
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
                 _, o = M.forward_window(p, mcfg, c, b_, K, st, k, train=True, first=first, dtype=dtype)
@@ -930,43 +880,24 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[..., None] = lambda fw, 
 
         video = np.asarray(rng.integers(0, 256, size=(T, H, W, 3)), np.uint8)
         p32 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), params)  # infer runs float32
-        inf = _infer_figures(infer_fn, video, p32, mcfg, bcfg, profile=bcfg.profile)
-        save(fw, inf)
-        if xla_options.compiler_options(graph_loops=True):  # a GPU: the same with the setting flipped
-            before = xla_options.GRAPH_LOOPS
-            xla_options.GRAPH_LOOPS = not before
-            try:
-                inf["opt_in"] = {"no_graph_loops" if before else "graph_loops":
-                                 _infer_figures(infer_fn, video, p32, mcfg, bcfg, profile=False)}
-            except Exception as e:  # noqa: BLE001 — recorded, not hidden (as _measure_opt_in)
-                inf["opt_in"] = {"no_graph_loops" if before else "graph_loops":
-                                 {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}}
-            finally:
-                xla_options.GRAPH_LOOPS = before
+        run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(video, p32, config=mcfg)))
+        t0 = time.perf_counter()
+        run()
+        first_s = time.perf_counter() - t0
+        tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
+                        warmup=bcfg.warmup)
+        inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s, **tm.to_dict()}
+        if bcfg.profile:
+            inf["profile"] = prof.profile_calls(run)
+        # A longer clip: its windows are chained (each starts from the last one's state) but
+        # dispatched without waiting, so the host's work per window overlaps the device's.
+        long_video = np.concatenate([video] * INFER_LONG_WINDOWS, axis=0)
+        run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(long_video, p32, config=mcfg)))
+        tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
+                        warmup=bcfg.warmup)
+        inf["long_video"] = {"video": list(long_video.shape), "windows": INFER_LONG_WINDOWS, **tm.to_dict(),
+                             "per_window_ms": tm.to_dict()["median_ms"] / INFER_LONG_WINDOWS}
     return fw, inf
-
-
-def _infer_figures(infer_fn: Callable, video: np.ndarray, params, mcfg, bcfg: BenchConfig, profile: bool) -> dict:
-    """``infer`` end to end on ``video`` (one window; first call, then timed) and on the same
-    video repeated ``INFER_LONG_WINDOWS`` times (per window), with the current settings."""
-    run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(video, params, config=mcfg)))
-    t0 = time.perf_counter()
-    run()
-    first_s = time.perf_counter() - t0
-    tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
-                    warmup=bcfg.warmup)
-    inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s, **tm.to_dict()}
-    if profile:
-        inf["profile"] = prof.profile_calls(run)
-    # A longer clip: its windows are chained (each starts from the last one's state) but
-    # dispatched without waiting, so the host's work per window overlaps the device's.
-    long_video = np.concatenate([video] * INFER_LONG_WINDOWS, axis=0)
-    run = lambda: jax.block_until_ready(jax.tree_util.tree_leaves(infer_fn(long_video, params, config=mcfg)))
-    tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
-                    warmup=bcfg.warmup)
-    inf["long_video"] = {"video": list(long_video.shape), "windows": INFER_LONG_WINDOWS, **tm.to_dict(),
-                         "per_window_ms": tm.to_dict()["median_ms"] / INFER_LONG_WINDOWS}
-    return inf
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1064,17 +995,6 @@ def _fmt_ms(fig: dict) -> str:
     return f"{fig['median_ms']:9.3f} {fig['p90_ms']:9.3f}{host}"
 
 
-def _batched_opt_in_lines(ro: dict) -> list[str]:
-    """The batched table's lines for ``ro["batched_opt_in"]`` (``_batched_factor_toggle``)."""
-    lines = []
-    for name, r in ro.get("batched_opt_in", {}).items():
-        if "error" in r:
-            lines.append(f"  {'fwd, ' + name:18s} failed: {r['error']}")
-            continue
-        lines.append(_batched_row("fwd, " + name, r))
-    return lines
-
-
 def _batched_row(label: str, r: dict) -> str:
     """One row of the batched table."""
     return (f"  {label:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
@@ -1126,7 +1046,6 @@ def format_table(res: dict) -> str:
                 lines.append(f"  {key:18s} stopped: {r['stopped']}")
                 continue
             lines.append(_batched_row(key, r))
-    lines += _batched_opt_in_lines(ro)
     lines += ["", f"{'peers (same window, CPU)':26s} {'check':>6s} {'max|Δq|':>9s} {'tol':>7s} "
               f"{'ms/window':>10s} {'ours ms':>8s} {'peer/ours':>9s}"]
     for name in PEER_NAMES:
@@ -1224,10 +1143,6 @@ def _format_model(res: dict) -> str:
             if lv:
                 lines.append(f"  {'':12s} {lv['per_window_ms']:9.3f} ms per window of a {lv['video'][0]}-frame video "
                              f"({lv['median_ms']:.1f} ms for its {lv['windows']} windows)")
-            for name, f in inf.get("opt_in", {}).items():
-                lines.append(f"  {'':12s} with {name}: " + (f"failed: {f['error']}" if "error" in f else
-                             f"{f['median_ms']:9.3f} ms (p90 {f['p90_ms']:.3f}; first call {f['first_call_s']:.1f} s), "
-                             f"{f['long_video']['per_window_ms']:.3f} ms per window of the long video"))
     return "\n".join(lines)
 
 
