@@ -272,5 +272,6 @@ def solve_with_gram(M, b, C, kernel: str = "auto"):
     if M.shape != (n, n) or b.shape != (n,) or C.shape[0] != n:
         raise ValueError(f"M, b, C: expected (n, n), (n,), (n, k), got {M.shape}, {b.shape}, {C.shape}")
     dtype = jnp.result_type(M, b, C)
-    X = spd_solve(M.astype(dtype), jnp.concatenate([b.astype(dtype)[:, None], C.astype(dtype)], axis=1), kernel)
-    return X[:, 0], C.astype(dtype).T @ X[:, 1:], X[:, 1:]
+    M, b, C = M.astype(dtype), b.astype(dtype), C.astype(dtype)
+    X = spd_solve(M, jnp.concatenate([b[:, None], C], axis=1), kernel)
+    return X[:, 0], C.T @ X[:, 1:], X[:, 1:]
