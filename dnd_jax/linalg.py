@@ -40,10 +40,13 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
+from dnd_jax import constants as C
+from dnd_jax import tree_ldl
+
 __all__ = ["SOLVE_KERNELS", "cho_solve", "cholesky", "resolve_solve_kernel", "solve_with_gram", "spd_solve"]
 
-SOLVE_KERNELS = ("auto", "xla", "pallas", "interpret", "pallas_blocked", "interpret_blocked", "pallas_sweep",
-                 "interpret_sweep")
+SOLVE_KERNELS = ("auto", "xla", "tree", "pallas", "interpret", "pallas_blocked", "interpret_blocked",
+                 "pallas_sweep", "interpret_sweep")
 
 
 def _sequential() -> bool:
@@ -162,7 +165,8 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     Cholesky route (``"xla"``). Named: ``"pallas"`` Gauss–Jordan (``linalg_pallas.solve``),
     ``"pallas_blocked"`` its blocked form, ``"pallas_sweep"`` the sweep — whatever the dtype
     (they need a GPU); ``"interpret"``, ``"interpret_blocked"``, ``"interpret_sweep"`` run the
-    same programs through Pallas's interpreter (tests)."""
+    same programs through Pallas's interpreter (tests); ``"tree"`` the block factorisation over
+    the body's tree (``dnd_jax.tree_ldl``; only for the body's M, n = 75), any backend."""
     if kernel not in SOLVE_KERNELS:
         raise ValueError(f"kernel: expected one of {SOLVE_KERNELS}, got {kernel!r}")
     from dnd_jax.linalg_pallas import TILE, fits, fits_blocked
@@ -170,6 +174,8 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     if kernel == "auto":
         gpu32 = jax.default_backend() == "gpu" and jnp.dtype(dtype) == jnp.float32
         return "pallas_sweep" if AUTO_KERNEL_ON_GPU and gpu32 and fits(n, k) else "xla"
+    if kernel == "tree" and n != C.NQ:
+        raise ValueError(f"M: kernel 'tree' solves the body's mass matrix (n = {C.NQ}), got n = {n}")
     if kernel.endswith("_blocked") and not fits_blocked(n, k):
         raise ValueError(f"B: kernel {kernel!r} needs ⌈n / 16⌉ · 16 + k ≤ {TILE}, got n = {n}, k = {k}")
     if kernel in ("pallas", "interpret", "pallas_sweep", "interpret_sweep") and not fits(n, k):
@@ -177,19 +183,28 @@ def resolve_solve_kernel(kernel: str, n: int, k: int, dtype=jnp.float32) -> str:
     return kernel
 
 
-# Under vmap over more systems than this, spd_solve's kernel route hands the batch to the
-# library route instead (one batched cuSOLVER factorisation and solve); None: never. H100,
+# Under vmap over more systems than this, spd_solve's Pallas kernel routes hand the batch to
+# LARGE_BATCH_ROUTE instead; None: never. H100,
 # 2026-12-14 (benchmarks/NOTES.md): the kernel took 0.28 ms for 64 systems against the
 # library's 0.47, and 1.00 ms for 1 024 against 0.64 (the library's on a TF32-made M, so
 # perhaps low): the switch lies between. (Those are Gauss–Jordan's figures; the sweep's batched
 # figures are not measured.)
 KERNEL_MAX_BATCH: int | None = 256
 
+# Where a Pallas route's batch over KERNEL_MAX_BATCH goes: "cholesky" (the library route: one
+# batched cuSOLVER factorisation and two cuBLAS triangular solves) or "tree" (the block
+# factorisation over the body's tree, ``dnd_jax.tree_ldl``: no fill-in, ≈ 8× fewer
+# multiply-adds, M's ≈ 1 400 non-zero block entries read instead of all 5 625).
+LARGE_BATCH_ROUTES = ("cholesky", "tree")
+LARGE_BATCH_ROUTE = "cholesky"
+
 
 def _kernel_call(route: str, M, B):
-    """One kernel solve; route: one of SOLVE_KERNELS' kernel routes."""
+    """One kernel solve; route: one of SOLVE_KERNELS' kernel routes or "tree"."""
     from dnd_jax.linalg_pallas import solve, solve_blocked, solve_sweep
 
+    if route == "tree":
+        return tree_ldl.solve(M, B)  # reads M's lower block triangle: no symmetrising pass
     fn = {"blocked": solve_blocked, "sweep": solve_sweep}.get(route.rpartition("_")[2], solve)
     return fn(_sym(M), B, interpret=route.startswith("interpret"))
 
@@ -210,7 +225,12 @@ def _kernel_primal(route: str):
     @primal.def_vmap
     def _rule(axis_size, in_batched, M, B):
         M, B = _broadcast(axis_size, in_batched, M, B)
-        if KERNEL_MAX_BATCH is not None and axis_size > KERNEL_MAX_BATCH:
+        if route != "tree" and KERNEL_MAX_BATCH is not None and axis_size > KERNEL_MAX_BATCH:
+            if LARGE_BATCH_ROUTE not in LARGE_BATCH_ROUTES:
+                raise ValueError(f"linalg.LARGE_BATCH_ROUTE: expected one of {LARGE_BATCH_ROUTES}, "
+                                 f"got {LARGE_BATCH_ROUTE!r}")
+            if LARGE_BATCH_ROUTE == "tree" and M.shape[-1] == C.NQ:
+                return jax.vmap(tree_ldl.solve)(M, B), True
             return jax.vmap(lambda M, B: cho_solve(cholesky(M), B))(M, B), True
         return jax.vmap(functools.partial(_kernel_call, route))(M, B), True
 

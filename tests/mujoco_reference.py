@@ -73,3 +73,32 @@ def joint_fk(m: mujoco.MjModel, q) -> tuple[np.ndarray, np.ndarray]:
     mujoco.mj_kinematics(m, data)
     bid = body_ids(m)
     return data.xpos[bid].copy(), data.xmat[bid].reshape(-1, 3, 3).copy()
+
+
+def mass_systems(n_states: int, k: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """M (S, 75, 75) from MuJoCo C at random states of random bodies, B (S, 75, k) random, and
+    X = M⁻¹ B by MuJoCo C's own sparse L'DL factorisation (``mj_factorM``, ``mj_solveM``), all
+    in the paper's dof order."""
+    from dnd_jax import body as body_lib
+
+    rng = np.random.default_rng(seed)
+    Ms, Bs, Xs = [], [], []
+    for _ in range(n_states):
+        m = mujoco.MjModel.from_xml_string(body_lib.write_mjcf(rng.uniform(-2.0, 2.0, body_lib.N_BETAS)))
+        d = mujoco.MjData(m)
+        q = np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-np.pi, np.pi, 3), rng.uniform(-1.2, 1.2, 69)])
+        set_state(m, d, q)
+        for stage in (mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_crb, mujoco.mj_factorM):
+            stage(m, d)
+        dof = paper_dof_index(m)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        B = rng.normal(size=(C.NQ, k))
+        y = np.zeros((k, m.nv))
+        y[:, dof] = B.T  # MuJoCo's dof order
+        x = np.zeros_like(y)
+        mujoco.mj_solveM(m, d, x, y)
+        Ms.append(full[np.ix_(dof, dof)])
+        Bs.append(B)
+        Xs.append(x[:, dof].T)
+    return np.stack(Ms), np.stack(Bs), np.stack(Xs)

@@ -220,6 +220,35 @@ def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
     assert set(timing._opt_in_settings(cfg)) == {"pallas_solve", "pallas_blocked_solve"}  # auto: the sweep
 
 
+def test_the_tree_route_is_timed_beside_the_default_above_the_kernel_batch(monkeypatch):
+    """Where Eq. 9 takes a kernel route, the largest batched row over ``linalg.KERNEL_MAX_BATCH``
+    windows is timed again with ``linalg.LARGE_BATCH_ROUTE`` flipped, and the default is
+    restored; with the Cholesky route (this CPU's "auto") there is nothing to flip."""
+    from dnd_jax import body as B
+    from dnd_jax import linalg
+
+    bcfg = timing.BenchConfig.quick()
+    mj = timing.template_mj_model()
+    win = timing.stance_window(mj, T=bcfg.T)
+    cfg = bcfg.rollout_config().replace(solve_kernel="interpret_sweep")
+    with jax.enable_x64(True):
+        body = B.load(dtype=jnp.float64)
+        bi, bs = timing.batch_windows(win[0], win[1], 2, seed=1)
+        args = lambda b: (body, timing.to_device(bi, jnp.float64), timing.to_device(bs, jnp.float64))  # noqa: E731
+        rows = [{"batch": 1, "median_ms": 1.0}, {"batch": 2, "median_ms": 2.0}]
+        assert timing._batched_route_toggle(cfg, args, rows, bcfg) == {}  # 2 ≤ 256
+        monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
+        assert timing._batched_route_toggle(bcfg.rollout_config(), args, rows, bcfg) == {}  # "auto" here: Cholesky
+        default = linalg.LARGE_BATCH_ROUTE
+        out = timing._batched_route_toggle(cfg, args, rows, bcfg)
+    assert linalg.LARGE_BATCH_ROUTE == default
+    (name, (fig,)), = out.items()
+    assert name == next(r for r in linalg.LARGE_BATCH_ROUTES if r != default) + "_route"
+    assert fig["batch"] == 2 and fig["frames_per_s"] > 0 and "error" not in fig
+    table = timing._batched_opt_in_lines({"batched_opt_in": out})
+    assert len(table) == 1 and name in table[0]
+
+
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="contact_mode"):
         timing.BenchConfig(contact_mode="gumbel")

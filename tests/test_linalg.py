@@ -114,32 +114,10 @@ N_STATES, K_RHS = 4, 13  # the rollout's 13 right-hand sides: q̈ and the QP's M
 @pytest.fixture(scope="module")
 def mass_systems():
     """M (S, 75, 75) from MuJoCo C at random states of random bodies, B (S, 75, 13) random, and
-    X = M⁻¹ B by MuJoCo C's own sparse L'DL factorisation (``mj_factorM``, ``mj_solveM``), all
-    in the paper's dof order."""
-    import mujoco
-    from mujoco_reference import paper_dof_index, set_state
+    X = M⁻¹ B by MuJoCo C's own sparse L'DL factorisation (``mujoco_reference.mass_systems``)."""
+    from mujoco_reference import mass_systems
 
-    rng = np.random.default_rng(75)
-    Ms, Bs, Xs = [], [], []
-    for _ in range(N_STATES):
-        m = mujoco.MjModel.from_xml_string(body_lib.write_mjcf(rng.uniform(-2.0, 2.0, body_lib.N_BETAS)))
-        d = mujoco.MjData(m)
-        q = np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-np.pi, np.pi, 3), rng.uniform(-1.2, 1.2, 69)])
-        set_state(m, d, q)
-        for stage in (mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_crb, mujoco.mj_factorM):
-            stage(m, d)
-        dof = paper_dof_index(m)
-        full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, d, full)
-        B = rng.normal(size=(C.NQ, K_RHS))
-        y = np.zeros((K_RHS, m.nv))
-        y[:, dof] = B.T  # MuJoCo's dof order
-        x = np.zeros_like(y)
-        mujoco.mj_solveM(m, d, x, y)
-        Ms.append(full[np.ix_(dof, dof)])
-        Bs.append(B)
-        Xs.append(x[:, dof].T)
-    return np.stack(Ms), np.stack(Bs), np.stack(Xs)
+    return mass_systems(N_STATES, K_RHS, seed=75)
 
 
 KERNELS = ("interpret", "interpret_blocked", "interpret_sweep")  # the Pallas programs, in Pallas's interpreter

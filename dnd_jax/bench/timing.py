@@ -28,7 +28,9 @@ Method
   batched rollout, the model window and ``infer`` are called three more times under JAX's
   profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
 - **Same-run A/Bs on a GPU**: the kernels "auto" leaves off (Eq. 9's other Pallas kernels, the
-  Horn Kabsch) are timed at batch 1 beside the default, so each default is decided on one card
+  Horn Kabsch) are timed at batch 1 beside the default, and the largest batch over
+  ``linalg.KERNEL_MAX_BATCH`` again with ``linalg.LARGE_BATCH_ROUTE`` flipped (cuSOLVER's dense
+  Cholesky or the block factorisation over the tree), so each default is decided on one card
   in one process; a kernel that fails is recorded, not raised.
 - **Memory**: XLA's own accounting of each executable (argument, output, temporary bytes) and,
   where the device reports it (GPUs), ``memory_stats()['peak_bytes_in_use']`` after each stage.
@@ -473,6 +475,44 @@ def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
     return {name: cfg.replace(solve_kernel=k) for name, k in kernels.items() if k != auto}
 
 
+def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], rows: list[dict],
+                          bcfg: BenchConfig) -> dict:
+    """Where ``cfg``'s Eq. 9 solve is a Pallas kernel route (on a GPU: "auto"), each batched
+    forward measured over ``linalg.KERNEL_MAX_BATCH`` windows again with the other
+    ``linalg.LARGE_BATCH_ROUTES`` entry as ``LARGE_BATCH_ROUTE``: the same run's A/B for that
+    default ({"<route>_route": [figures with batch and frames/s (or an error), the largest with
+    a profile summary when ``bcfg.profile``]}), or {} where no such batch was measured."""
+    from dnd_jax import linalg
+
+    route = linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, DTYPES[bcfg.dtype])
+    if route in ("xla", "tree") or linalg.KERNEL_MAX_BATCH is None:
+        return {}
+    big = [r["batch"] for r in rows if r.get("batch") and r["batch"] > linalg.KERNEL_MAX_BATCH and "median_ms" in r]
+    if not big:
+        return {}
+    before = linalg.LARGE_BATCH_ROUTE
+    other = next(r for r in linalg.LARGE_BATCH_ROUTES if r != before)
+    linalg.LARGE_BATCH_ROUTE = other
+    jax.clear_caches()  # the scan's batched body is cached from the default's trace
+    figs = []
+    try:
+        fn = batched(rollout_fn(cfg), False)
+        for b in big:
+            fig = _measure_opt_in(fn, args(b), bcfg)
+            if "median_ms" in fig:
+                _add_rates(fig, b, bcfg.T)
+                if bcfg.profile and b == big[-1]:
+                    compiled = jax.jit(fn).lower(*args(b)).compile()  # a cache hit after the timing's
+                    fig["profile"] = prof.profile_calls(lambda: _block(compiled(*args(b))))
+            else:
+                fig["batch"] = b
+            figs.append(fig)
+    finally:
+        linalg.LARGE_BATCH_ROUTE = before
+        jax.clear_caches()
+    return {f"{other}_route": figs}
+
+
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
                   ) -> tuple[dict, dict]:
     """Our rollout at ``bcfg.dtype``: batch-1 latency and the batched sweep, forward first
@@ -518,8 +558,13 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             "fwd": sweep(lambda b: batched(rollout_fn(cfg), False), args, bcfg.batch_sizes, bcfg,
                          bcfg.T, batch1=fwd1, profile=bcfg.profile),
         }
-        if save is not None:
+        if save is not None:  # what is done, should the opt-in take the process down
             save(out)
+        toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd"], bcfg)
+        if toggle:
+            out["batched_opt_in"] = toggle
+            if save is not None:
+                save(out)
         if bcfg.grad:
             bwd1, _ = measure(rollout_grad_fn(cfg), (body, inputs, init), bcfg)
             out["batch1"]["fwd_bwd"] = bwd1
@@ -995,6 +1040,18 @@ def _fmt_ms(fig: dict) -> str:
     return f"{fig['median_ms']:9.3f} {fig['p90_ms']:9.3f}{host}"
 
 
+def _batched_opt_in_lines(ro: dict) -> list[str]:
+    """The batched table's lines for ``ro["batched_opt_in"]`` (``_batched_route_toggle``)."""
+    lines = []
+    for name, rows in ro.get("batched_opt_in", {}).items():
+        for r in rows:
+            if "error" in r:
+                lines.append(f"  {'fwd, ' + name:18s} B = {r['batch']} failed: {r['error']}")
+                continue
+            lines.append(_batched_row("fwd, " + name, r))
+    return lines
+
+
 def _batched_row(label: str, r: dict) -> str:
     """One row of the batched table."""
     return (f"  {label:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
@@ -1046,6 +1103,7 @@ def format_table(res: dict) -> str:
                 lines.append(f"  {key:18s} stopped: {r['stopped']}")
                 continue
             lines.append(_batched_row(key, r))
+    lines += _batched_opt_in_lines(ro)
     lines += ["", f"{'peers (same window, CPU)':26s} {'check':>6s} {'max|Δq|':>9s} {'tol':>7s} "
               f"{'ms/window':>10s} {'ours ms':>8s} {'peer/ours':>9s}"]
     for name in PEER_NAMES:
