@@ -29,7 +29,9 @@ tests/test_linalg.py checks values and gradients against JAX's own functions.
 float32 by default, ``AUTO_KERNEL_ON_GPU``: ``kernel="pallas_sweep"``) by one Pallas kernel
 (``dnd_jax.linalg_pallas``: the symmetric sweep, or Gauss–Jordan or its blocked form, on a
 register tile), whose reverse mode (``X = M⁻¹ B``: ``B̄ = M⁻¹ X̄``, ``M̄ = −sym(B̄ Xᵀ)``) solves
-with the same kernel.
+with the same kernel; under ``vmap`` over more than ``KERNEL_MAX_BATCH`` systems the kernel
+routes hand the batch to ``LARGE_BATCH_ROUTE``: the batched Cholesky route, or the block
+factorisation over the body's tree (``dnd_jax.tree_ldl``; also a route of its own, ``"tree"``).
 """
 
 from __future__ import annotations
@@ -199,12 +201,23 @@ LARGE_BATCH_ROUTES = ("cholesky", "tree")
 LARGE_BATCH_ROUTE = "cholesky"
 
 
+# On the CPU, "auto" solves a batch of the body's mass matrices (``spd_solve(tree_sparse=True)``
+# under ``vmap``) by the tree (``dnd_jax.tree_ldl``) instead of one LAPACK call per matrix; one
+# matrix still goes to LAPACK. 2-core dev CPU, 2026-12-14 (benchmarks/NOTES.md), batched rollout
+# per call, Cholesky → tree: fwd+bwd 8 windows 219–246 → 107–157 ms, 64 windows 1 550 → 823 ms;
+# fwd 64 windows 245–257 → 216–219 ms; at batch 1 LAPACK is faster (4.9 against 8.1 ms).
+CPU_BATCHED_TREE = True
+
+
 def _kernel_call(route: str, M, B):
-    """One kernel solve; route: one of SOLVE_KERNELS' kernel routes or "tree"."""
+    """One solve by ``route``: one of SOLVE_KERNELS' kernel routes, "tree", or "lapack" (the
+    Cholesky route, whose batches ``_kernel_primal`` hands to the tree)."""
     from dnd_jax.linalg_pallas import solve, solve_blocked, solve_sweep
 
     if route == "tree":
         return tree_ldl.solve(M, B)  # reads M's lower block triangle: no symmetrising pass
+    if route == "lapack":
+        return cho_solve(cholesky(M), B)
     fn = {"blocked": solve_blocked, "sweep": solve_sweep}.get(route.rpartition("_")[2], solve)
     return fn(_sym(M), B, interpret=route.startswith("interpret"))
 
@@ -214,9 +227,11 @@ def _broadcast(axis_size, in_batched, *xs):
     return tuple(x if bt else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, bt in zip(xs, in_batched))
 
 
-@functools.lru_cache(maxsize=4)
-def _kernel_primal(route: str):
-    """The kernel's solve, with a batching rule that picks the route by the batch's size."""
+@functools.lru_cache(maxsize=8)
+def _kernel_primal(route: str, tree_sparse: bool):
+    """The route's solve, with a batching rule that picks the route by the batch's size: a
+    Pallas route's batch over ``KERNEL_MAX_BATCH`` goes to ``LARGE_BATCH_ROUTE`` (the tree only
+    where M has the body's sparsity, ``tree_sparse``), a "lapack" batch to the tree."""
 
     @jax.custom_batching.custom_vmap
     def primal(M, B):
@@ -225,11 +240,13 @@ def _kernel_primal(route: str):
     @primal.def_vmap
     def _rule(axis_size, in_batched, M, B):
         M, B = _broadcast(axis_size, in_batched, M, B)
+        if route == "lapack":
+            return jax.vmap(tree_ldl.solve)(M, B), True
         if route != "tree" and KERNEL_MAX_BATCH is not None and axis_size > KERNEL_MAX_BATCH:
             if LARGE_BATCH_ROUTE not in LARGE_BATCH_ROUTES:
                 raise ValueError(f"linalg.LARGE_BATCH_ROUTE: expected one of {LARGE_BATCH_ROUTES}, "
                                  f"got {LARGE_BATCH_ROUTE!r}")
-            if LARGE_BATCH_ROUTE == "tree" and M.shape[-1] == C.NQ:
+            if LARGE_BATCH_ROUTE == "tree" and tree_sparse:
                 return jax.vmap(tree_ldl.solve)(M, B), True
             return jax.vmap(lambda M, B: cho_solve(cholesky(M), B))(M, B), True
         return jax.vmap(functools.partial(_kernel_call, route))(M, B), True
@@ -237,28 +254,32 @@ def _kernel_primal(route: str):
     return primal
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _kernel_solve(route, M, B):
-    return _kernel_primal(route)(M, B)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _kernel_solve(route, tree_sparse, M, B):
+    return _kernel_primal(route, tree_sparse)(M, B)
 
 
-def _kernel_solve_fwd(route, M, B):
-    X = _kernel_solve(route, M, B)
+def _kernel_solve_fwd(route, tree_sparse, M, B):
+    X = _kernel_solve(route, tree_sparse, M, B)
     return X, (M, X)
 
 
-def _kernel_solve_bwd(route, res, X_bar):
+def _kernel_solve_bwd(route, tree_sparse, res, X_bar):
     M, X = res
-    B_bar = _kernel_solve(route, M, X_bar)  # M symmetric: M⁻ᵀ X̄ = M⁻¹ X̄
+    B_bar = _kernel_solve(route, tree_sparse, M, X_bar)  # M symmetric: M⁻ᵀ X̄ = M⁻¹ X̄
     return -_sym(B_bar @ X.T), B_bar
 
 
 _kernel_solve.defvjp(_kernel_solve_fwd, _kernel_solve_bwd)
 
 
-def spd_solve(M, B, kernel: str = "auto"):
-    """M⁻¹ B for a symmetric positive definite M (n, n) (symmetrised first), B (n,) or (n, k),
-    by the route ``resolve_solve_kernel`` picks (module docstring).  → B's shape"""
+def spd_solve(M, B, kernel: str = "auto", tree_sparse: bool = False):
+    """M⁻¹ B for a symmetric positive definite M (n, n) (symmetrised first, or its lower
+    triangle read), B (n,) or (n, k), by the route ``resolve_solve_kernel`` picks (module
+    docstring). ``tree_sparse``: M is the body's mass matrix (75, 75, paper order: the tree's
+    sparsity, ``dnd_jax.tree_ldl``), so that batches may be solved by the tree — on the CPU with
+    ``CPU_BATCHED_TREE``, on a GPU over ``KERNEL_MAX_BATCH`` with ``LARGE_BATCH_ROUTE = "tree"``.
+    → B's shape"""
     _check("M", M, (2,))
     _check("B", B, (1, 2))
     M, B = jnp.asarray(M), jnp.asarray(B)
@@ -266,16 +287,20 @@ def spd_solve(M, B, kernel: str = "auto"):
         raise ValueError(f"M: expected a square matrix, got shape {M.shape}")
     if B.shape[0] != M.shape[0]:
         raise ValueError(f"B: expected {M.shape[0]} rows to match M {M.shape}, got shape {B.shape}")
+    if tree_sparse and M.shape[0] != C.NQ:
+        raise ValueError(f"M: tree_sparse=True means the body's mass matrix (n = {C.NQ}), got n = {M.shape[0]}")
     B2 = B[:, None] if B.ndim == 1 else B
     dtype = jnp.result_type(M, B)
     route = resolve_solve_kernel(kernel, M.shape[0], B2.shape[1], dtype)
     if route == "xla":
-        return cho_solve(cholesky(M), B)
-    X = _kernel_solve(route, M.astype(dtype), B2.astype(dtype))
+        if not (kernel == "auto" and tree_sparse and CPU_BATCHED_TREE and _sequential()):
+            return cho_solve(cholesky(M), B)
+        route = "lapack"  # one matrix: LAPACK; a batch: the tree
+    X = _kernel_solve(route, tree_sparse, M.astype(dtype), B2.astype(dtype))
     return X[:, 0] if B.ndim == 1 else X
 
 
-def solve_with_gram(M, b, C, kernel: str = "auto"):
+def solve_with_gram(M, b, C, kernel: str = "auto", tree_sparse: bool = False):
     """For a symmetric positive definite M (n, n), b (n,), C (n, k): (M⁻¹ b, Cᵀ M⁻¹ C (k, k),
     X = M⁻¹ C (n, k)) from one ``spd_solve`` with 1 + k columns (Eq. 9's q̈ and the contact QP's
     A_q M⁻¹ A_qᵀ in one pass; X y is the QP's update M⁻¹ A_qᵀ y), differentiated by JAX
@@ -293,5 +318,5 @@ def solve_with_gram(M, b, C, kernel: str = "auto"):
         raise ValueError(f"M, b, C: expected (n, n), (n,), (n, k), got {M.shape}, {b.shape}, {C.shape}")
     dtype = jnp.result_type(M, b, C)
     M, b, C = M.astype(dtype), b.astype(dtype), C.astype(dtype)
-    X = spd_solve(M, jnp.concatenate([b[:, None], C], axis=1), kernel)
+    X = spd_solve(M, jnp.concatenate([b[:, None], C], axis=1), kernel, tree_sparse)
     return X[:, 0], C.T @ X[:, 1:], X[:, 1:]

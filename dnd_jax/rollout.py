@@ -217,10 +217,10 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         if cfg.qp and contact.shares_mass_solve(cfg.qp_cfg):
             # One pass with M for Eq. 9 and the QP's A_q M⁻¹ A_qᵀ; its update M⁻¹ A_qᵀ y later.
             A_qT = contact.world_velocity_rows(Qs.jac_site, R_next)[..., :C.NQ].reshape(-1, C.NQ).T
-            qdd, gram_q, MinvA = linalg.solve_with_gram(Qs.M, rhs, A_qT, cfg.solve_kernel)
+            qdd, gram_q, MinvA = linalg.solve_with_gram(Qs.M, rhs, A_qT, cfg.solve_kernel, tree_sparse=True)
             mass_solve = (gram_q, lambda y: MinvA @ y)
         else:
-            qdd = linalg.spd_solve(Qs.M, rhs, cfg.solve_kernel)
+            qdd = linalg.spd_solve(Qs.M, rhs, cfg.solve_kernel, tree_sparse=True)
         if implicit:
             qdd = qdd / s_pd
             tau = tau - Qs.M @ ((s_pd - 1.0) * qdd)  # the PD torque applied: M (e − (s − 1) q̈)

@@ -220,33 +220,33 @@ def test_opt_in_kernels_are_timed_on_a_gpu_only(monkeypatch):
     assert set(timing._opt_in_settings(cfg)) == {"pallas_solve", "pallas_blocked_solve"}  # auto: the sweep
 
 
-def test_the_tree_route_is_timed_beside_the_default_above_the_kernel_batch(monkeypatch):
-    """Where Eq. 9 takes a kernel route, the largest batched row over ``linalg.KERNEL_MAX_BATCH``
-    windows is timed again with ``linalg.LARGE_BATCH_ROUTE`` flipped, and the default is
-    restored; with the Cholesky route (this CPU's "auto") there is nothing to flip."""
+def test_the_batch_solve_route_is_timed_beside_the_default(monkeypatch):
+    """Batched rows are timed again with the setting that routes a batch of Eq. 9's solves
+    flipped, and the default is restored: on this CPU ``CPU_BATCHED_TREE`` (every batch over 1);
+    where a kernel route is taken, ``LARGE_BATCH_ROUTE`` over ``KERNEL_MAX_BATCH`` only."""
     from dnd_jax import body as B
     from dnd_jax import linalg
 
     bcfg = timing.BenchConfig.quick()
     mj = timing.template_mj_model()
     win = timing.stance_window(mj, T=bcfg.T)
-    cfg = bcfg.rollout_config().replace(solve_kernel="interpret_sweep")
+    kernel_cfg = bcfg.rollout_config().replace(solve_kernel="interpret_sweep")
     with jax.enable_x64(True):
         body = B.load(dtype=jnp.float64)
         bi, bs = timing.batch_windows(win[0], win[1], 2, seed=1)
         args = lambda b: (body, timing.to_device(bi, jnp.float64), timing.to_device(bs, jnp.float64))  # noqa: E731
         rows = [{"batch": 1, "median_ms": 1.0}, {"batch": 2, "median_ms": 2.0}]
-        assert timing._batched_route_toggle(cfg, args, rows, bcfg) == {}  # 2 ≤ 256
+        assert timing._batched_route_toggle(kernel_cfg, args, rows, bcfg) == {}  # 2 ≤ 256
+        assert timing._batched_route_toggle(bcfg.rollout_config().replace(solve_kernel="xla"), args, rows, bcfg) == {}
+        cpu = timing._batched_route_toggle(bcfg.rollout_config(), args, rows, bcfg, grad=True)
         monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
-        assert timing._batched_route_toggle(bcfg.rollout_config(), args, rows, bcfg) == {}  # "auto" here: Cholesky
-        default = linalg.LARGE_BATCH_ROUTE
-        out = timing._batched_route_toggle(cfg, args, rows, bcfg)
-    assert linalg.LARGE_BATCH_ROUTE == default
-    (name, (fig,)), = out.items()
-    assert name == next(r for r in linalg.LARGE_BATCH_ROUTES if r != default) + "_route"
-    assert fig["batch"] == 2 and fig["frames_per_s"] > 0 and "error" not in fig
-    table = timing._batched_opt_in_lines({"batched_opt_in": out})
-    assert len(table) == 1 and name in table[0]
+        gpu = timing._batched_route_toggle(kernel_cfg, args, rows, bcfg)
+    assert linalg.CPU_BATCHED_TREE is True and linalg.LARGE_BATCH_ROUTE == "cholesky"  # restored
+    for out, want in ((cpu, "cholesky_route_fwd_bwd"), (gpu, "tree_route")):
+        (name, (fig,)), = out.items()
+        assert name == want and fig["batch"] == 2 and fig["frames_per_s"] > 0 and "error" not in fig, out
+        table = timing._batched_opt_in_lines({"batched_opt_in": out})
+        assert len(table) == 1 and name.split("_")[0] in table[0]
 
 
 def test_bad_config_raises():

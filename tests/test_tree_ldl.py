@@ -124,24 +124,46 @@ def test_gradients_match_finite_differences_and_jax(mass_systems):
 
 
 def test_large_batches_of_a_kernel_route_can_take_the_tree(mass_systems, monkeypatch):
-    """With ``LARGE_BATCH_ROUTE = "tree"``, a Pallas route's batch over ``KERNEL_MAX_BATCH`` is
-    solved by the tree (no Pallas call and no Cholesky in the program): MuJoCo C's M⁻¹ B."""
+    """With ``LARGE_BATCH_ROUTE = "tree"``, a Pallas route's batch over ``KERNEL_MAX_BATCH`` of the
+    body's M (``tree_sparse=True``) is solved by the tree (no Pallas call and no Cholesky in the
+    program): MuJoCo C's M⁻¹ B. A matrix not declared tree-sparse keeps the Cholesky route."""
     M, B, X = mass_systems
-    solve = jax.vmap(lambda M, B: linalg.spd_solve(M, B, kernel="interpret_sweep"))
+    solve = lambda sparse: jax.vmap(lambda M, B: linalg.spd_solve(M, B, "interpret_sweep", tree_sparse=sparse))  # noqa: E731
     monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
     monkeypatch.setattr(linalg, "LARGE_BATCH_ROUTE", "tree")
-    jax.clear_caches()
-    jaxpr = str(jax.make_jaxpr(solve)(M, B))
-    assert "pallas_call" not in jaxpr and "cholesky" not in jaxpr
-    np.testing.assert_array_less(np.abs(np.asarray(jax.jit(solve)(M, B)) - X) / np.abs(X).max(), 1e-9)
-    monkeypatch.setattr(linalg, "LARGE_BATCH_ROUTE", "cholesky")
     jax.clear_caches()  # the batching rule's trace is cached
-    assert "cholesky" in str(jax.make_jaxpr(solve)(M, B))
+    jaxpr = str(jax.make_jaxpr(solve(True))(M, B))
+    assert "pallas_call" not in jaxpr and "cholesky" not in jaxpr
+    assert "cholesky" in str(jax.make_jaxpr(solve(False))(M, B))
+    np.testing.assert_array_less(np.abs(np.asarray(jax.jit(solve(True))(M, B)) - X) / np.abs(X).max(), 1e-9)
+    monkeypatch.setattr(linalg, "LARGE_BATCH_ROUTE", "cholesky")
+    jax.clear_caches()
+    assert "cholesky" in str(jax.make_jaxpr(solve(True))(M, B))
     monkeypatch.setattr(linalg, "LARGE_BATCH_ROUTE", "cusolver")
     jax.clear_caches()
     with pytest.raises(ValueError, match="LARGE_BATCH_ROUTE: expected one of"):
-        jax.make_jaxpr(solve)(M, B)
+        jax.make_jaxpr(solve(True))(M, B)
     jax.clear_caches()
+
+
+def test_auto_on_the_cpu_solves_batches_of_the_body_by_the_tree(mass_systems, monkeypatch):
+    """On this CPU "auto" (``CPU_BATCHED_TREE``) hands a batch of the body's M to the tree and one
+    matrix to LAPACK, both MuJoCo C's M⁻¹ B; their gradients = JAX's of ``jnp.linalg.solve``."""
+    M, B, X = mass_systems
+    solve = lambda M, B: linalg.spd_solve(M, B, tree_sparse=True)  # noqa: E731
+    assert linalg.CPU_BATCHED_TREE and "cholesky" not in str(jax.make_jaxpr(jax.vmap(solve))(M, B))
+    assert "cholesky" in str(jax.make_jaxpr(solve)(M[0], B[0]))
+    assert "cholesky" in str(jax.make_jaxpr(jax.vmap(linalg.spd_solve))(M, B))  # not declared: LAPACK
+    scale = np.abs(X).max()
+    np.testing.assert_array_less(np.abs(np.asarray(jax.jit(jax.vmap(solve))(M, B)) - X) / scale, 1e-9)
+    np.testing.assert_array_less(np.abs(np.asarray(jax.jit(solve)(M[0], B[0])) - X[0]) / scale, 1e-9)
+    W = jnp.asarray(np.random.default_rng(4).normal(size=B.shape[1:]))
+    loss = lambda f: lambda M, B: jnp.sum(W * jnp.sin(f(M, B)))  # noqa: E731
+    g = lambda f: jax.jit(jax.vmap(jax.grad(loss(f), argnums=(0, 1))))  # noqa: E731
+    (gM, gB), (wM, wB) = g(solve)(M, B), g(jnp.linalg.solve)(M, B)
+    sym = lambda X: 0.5 * (X + jnp.swapaxes(X, -1, -2))  # noqa: E731
+    np.testing.assert_allclose(sym(gM), sym(wM), rtol=0, atol=1e-9 * float(np.abs(wM).max()))
+    np.testing.assert_allclose(gB, wB, rtol=0, atol=1e-9 * float(np.abs(wB).max()))
 
 
 def test_the_rollout_moves_the_same_with_the_tree_route():
@@ -169,3 +191,5 @@ def test_bad_arguments_raise():
         tree_ldl.solve(jnp.eye(C.NQ), jnp.ones((C.NQ + 1, 2)))
     with pytest.raises(ValueError, match="kernel 'tree' solves the body's mass matrix"):
         linalg.spd_solve(jnp.eye(7), jnp.ones(7), kernel="tree")
+    with pytest.raises(ValueError, match="tree_sparse=True means the body's mass matrix"):
+        linalg.spd_solve(jnp.eye(7), jnp.ones(7), tree_sparse=True)

@@ -28,10 +28,11 @@ Method
   batched rollout, the model window and ``infer`` are called three more times under JAX's
   profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
 - **Same-run A/Bs on a GPU**: the kernels "auto" leaves off (Eq. 9's other Pallas kernels, the
-  Horn Kabsch) are timed at batch 1 beside the default, and the largest batch over
-  ``linalg.KERNEL_MAX_BATCH`` again with ``linalg.LARGE_BATCH_ROUTE`` flipped (cuSOLVER's dense
-  Cholesky or the block factorisation over the tree), so each default is decided on one card
-  in one process; a kernel that fails is recorded, not raised.
+  Horn Kabsch) are timed at batch 1 beside the default, and the batched rows again with the
+  batch's solve route flipped (the dense Cholesky or the block factorisation over the tree:
+  ``linalg.CPU_BATCHED_TREE`` on the CPU, ``linalg.LARGE_BATCH_ROUTE`` over
+  ``linalg.KERNEL_MAX_BATCH`` on a GPU), so each default is decided on one machine in one
+  process; a kernel that fails is recorded, not raised.
 - **Memory**: XLA's own accounting of each executable (argument, output, temporary bytes) and,
   where the device reports it (GPUs), ``memory_stats()['peak_bytes_in_use']`` after each stage.
 """
@@ -475,42 +476,59 @@ def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
     return {name: cfg.replace(solve_kernel=k) for name, k in kernels.items() if k != auto}
 
 
-def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], rows: list[dict],
-                          bcfg: BenchConfig) -> dict:
-    """Where ``cfg``'s Eq. 9 solve is a Pallas kernel route (on a GPU: "auto"), each batched
-    forward measured over ``linalg.KERNEL_MAX_BATCH`` windows again with the other
-    ``linalg.LARGE_BATCH_ROUTES`` entry as ``LARGE_BATCH_ROUTE``: the same run's A/B for that
-    default ({"<route>_route": [figures with batch and frames/s (or an error), the largest with
-    a profile summary when ``bcfg.profile``]}), or {} where no such batch was measured."""
+def _batched_route_setting(cfg: R.RolloutConfig, dtype) -> tuple[str, Any, Any, int] | None:
+    """The ``linalg`` setting that picks how a batch of Eq. 9's solves is done for ``cfg`` on
+    this backend: (name, its value now, the other value, the smallest batch it acts on), or
+    None. On the CPU ("auto" → Cholesky): ``CPU_BATCHED_TREE`` (every batch); where a Pallas
+    kernel route is taken (a GPU): ``LARGE_BATCH_ROUTE`` (batches over ``KERNEL_MAX_BATCH``)."""
     from dnd_jax import linalg
 
-    route = linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, DTYPES[bcfg.dtype])
-    if route in ("xla", "tree") or linalg.KERNEL_MAX_BATCH is None:
+    route = linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, 1, dtype)
+    if route == "xla":
+        if cfg.solve_kernel != "auto" or jax.default_backend() != "cpu":
+            return None
+        return "CPU_BATCHED_TREE", linalg.CPU_BATCHED_TREE, not linalg.CPU_BATCHED_TREE, 2
+    if route == "tree" or linalg.KERNEL_MAX_BATCH is None:
+        return None
+    other = next(r for r in linalg.LARGE_BATCH_ROUTES if r != linalg.LARGE_BATCH_ROUTE)
+    return "LARGE_BATCH_ROUTE", linalg.LARGE_BATCH_ROUTE, other, linalg.KERNEL_MAX_BATCH + 1
+
+
+def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], rows: list[dict],
+                          bcfg: BenchConfig, grad: bool = False) -> dict:
+    """Each batched row (forward, or ``grad``: fwd+bwd) that ``_batched_route_setting`` acts on,
+    measured again with that setting flipped: the same run's A/B for its default
+    ({"tree_route" | "cholesky_route": [figures with batch and frames/s (or an error), the
+    largest forward with a profile summary when ``bcfg.profile``]}), or {} where there is none."""
+    from dnd_jax import linalg
+
+    setting = _batched_route_setting(cfg, DTYPES[bcfg.dtype])
+    if setting is None:
         return {}
-    big = [r["batch"] for r in rows if r.get("batch") and r["batch"] > linalg.KERNEL_MAX_BATCH and "median_ms" in r]
+    name, before, flipped, smallest = setting
+    big = [r["batch"] for r in rows if r.get("batch") and r["batch"] >= smallest and "median_ms" in r]
     if not big:
         return {}
-    before = linalg.LARGE_BATCH_ROUTE
-    other = next(r for r in linalg.LARGE_BATCH_ROUTES if r != before)
-    linalg.LARGE_BATCH_ROUTE = other
+    tree = flipped is True or flipped == "tree"
+    setattr(linalg, name, flipped)
     jax.clear_caches()  # the scan's batched body is cached from the default's trace
     figs = []
     try:
-        fn = batched(rollout_fn(cfg), False)
+        fn = batched(rollout_fn(cfg), grad)
         for b in big:
             fig = _measure_opt_in(fn, args(b), bcfg)
             if "median_ms" in fig:
                 _add_rates(fig, b, bcfg.T)
-                if bcfg.profile and b == big[-1]:
+                if bcfg.profile and not grad and b == big[-1]:
                     compiled = jax.jit(fn).lower(*args(b)).compile()  # a cache hit after the timing's
                     fig["profile"] = prof.profile_calls(lambda: _block(compiled(*args(b))))
             else:
                 fig["batch"] = b
             figs.append(fig)
     finally:
-        linalg.LARGE_BATCH_ROUTE = before
+        setattr(linalg, name, before)
         jax.clear_caches()
-    return {f"{other}_route": figs}
+    return {("tree_route" if tree else "cholesky_route") + ("_fwd_bwd" if grad else ""): figs}
 
 
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
@@ -571,6 +589,11 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             out["batched"]["fwd_bwd"] = sweep(lambda b: batched(rollout_fn(cfg), True), args,
                                               bcfg.grad_batch_sizes or bcfg.batch_sizes, bcfg,
                                               bcfg.T, batch1=bwd1)
+            if save is not None:
+                save(out)
+            toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd_bwd"], bcfg, grad=True)
+            if toggle:
+                out.setdefault("batched_opt_in", {}).update(toggle)
         else:
             out["batch1"]["fwd_bwd"] = out["batched"]["fwd_bwd"] = {"skipped": "not requested (grad=False)"}
         cache.clear()
@@ -1046,9 +1069,10 @@ def _batched_opt_in_lines(ro: dict) -> list[str]:
     for name, rows in ro.get("batched_opt_in", {}).items():
         for r in rows:
             if "error" in r:
-                lines.append(f"  {'fwd, ' + name:18s} B = {r['batch']} failed: {r['error']}")
+                lines.append(f"  {name:18s} B = {r['batch']} failed: {r['error']}")
                 continue
-            lines.append(_batched_row("fwd, " + name, r))
+            key = "fwd_bwd" if name.endswith("_fwd_bwd") else "fwd"
+            lines.append(_batched_row(f"{key}, {name.removesuffix('_fwd_bwd').removesuffix('_route')}", r))
     return lines
 
 
