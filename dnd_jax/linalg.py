@@ -195,8 +195,8 @@ KERNEL_MAX_BATCH: int | None = 256
 
 # Where a Pallas route's batch over KERNEL_MAX_BATCH goes: "cholesky" (the library route: one
 # batched cuSOLVER factorisation and two cuBLAS triangular solves) or "tree" (the block
-# factorisation over the body's tree, ``dnd_jax.tree_ldl``: no fill-in, ≈ 8× fewer
-# multiply-adds, M's ≈ 1 400 non-zero block entries read instead of all 5 625).
+# factorisation over the body's tree, ``dnd_jax.tree_ldl``: no fill-in, ≈ 5× fewer
+# multiply-adds, 1 296 of M's 5 625 entries read).
 LARGE_BATCH_ROUTES = ("cholesky", "tree")
 LARGE_BATCH_ROUTE = "cholesky"
 

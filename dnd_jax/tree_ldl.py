@@ -1,4 +1,4 @@
-r"""M⁻¹ B for the body's mass matrix by its block LᵀDL factorisation over the kinematic tree.
+r"""M⁻¹ B for the body's mass matrix by its block Cholesky factorisation over the kinematic tree.
 
 M (75, 75, paper order) is sparse in a fixed way: group the dofs in **nodes** of three, node 0
 the root's three slides (q[0:3]) and node j + 1 SMPL body j's three hinges (q[3 + 3j : 6 + 3j],
@@ -6,25 +6,27 @@ the root's three slides (q[0:3]) and node j + 1 SMPL body j's three hinges (q[3 
 Block (a, b) of M is non-zero only when a is b, an ancestor or a descendant of b: a dof moves
 only the bodies below it (Eq. 1). Eliminating the nodes deepest first then creates no fill-in
 (Featherstone, "Efficient factorization of the joint-space inertia matrix for branched
-kinematic trees", IJRR 24(6), 2005; *Rigid Body Dynamics Algorithms* §6.5, the LTDL
-factorisation, here in 3 × 3 blocks):
+kinematic trees", IJRR 24(6), 2005; *Rigid Body Dynamics Algorithms* §6.5: the LTDL
+factorisation; here its Cholesky form in 3 × 3 blocks):
 
-    for each node k, deepest first:   D_k = M_kk,   L_ki = D_k⁻¹ M_ki          (i ∈ anc(k)),
-                                      M_ij ← M_ij − M_kiᵀ L_kj    (i, j ∈ anc(k), j = i or j ∈ anc(i)),
+    for each node k, deepest first:   l_k l_kᵀ = M_kk  (3 × 3 Cholesky),   G_ki = l_k⁻¹ M_ki  (i ∈ anc(k)),
+                                      M_ij ← M_ij − G_kiᵀ G_kj    (i, j ∈ anc(k), j = i or j ∈ anc(i)),
 
-so that M = Lᵀ D L with L unit block-lower-triangular, its blocks in M's own pattern, and D
-block diagonal. Then M X = B is three sweeps over the tree:
+which is the Cholesky factorisation of M with its nodes in that order (the factor's blocks:
+l_k on the diagonal, G_kiᵀ in row i of column k), every block in M's own pattern. Then
+M X = B is two sweeps over the tree:
 
-    Lᵀ Y = B   (deepest first: Y_i ← Y_i − L_kiᵀ Y_k for i ∈ anc(k)),
-    Z = D⁻¹ Y,
-    L X = Z    (root first:    X_k = Z_k − Σ_{i ∈ anc(k)} L_ki X_i).
+    deepest first:   y_k = l_k⁻¹ b_k,   b_i ← b_i − G_kiᵀ y_k   (i ∈ anc(k)),
+    root first:      x_k = l_k⁻ᵀ (y_k − Σ_{i ∈ anc(k)} G_ki x_i).
 
 Every node of one depth is eliminated at once (their updates only meet in shared ancestors,
-summed first): 10 depths, so the factorisation and each sweep are ≈ 10 gathers and
-scatter-adds of small 3 × 3 blocks, ≈ 17 k multiply-adds for the factor and ≈ 2.3 k per
-right-hand side (against ≈ 140 k and 5.6 k for the dense Cholesky route), reading only M's
-≈ 1 400 non-zero block entries. D_k's inverse is its adjugate over its determinant (D_k is a
-Schur complement of the symmetric positive definite M, so itself positive definite).
+summed first): 9 depths below the root, so the factorisation and each sweep are ≈ 9 gathers and
+scatter-adds of 3 × 3 blocks — 144 blocks (1 296 of M's 5 625 entries) read, ≈ 13.6 k
+multiply-adds for the factor and ≈ 2.4 k per right-hand side, against ≈ 70 k and 5.6 k for
+the dense Cholesky. The 3 × 3 factors and substitutions are written out (elementwise ops that
+XLA fuses). Numerically it is a Cholesky factorisation (backward stable for any symmetric
+order); in float32 its error is that of a textbook one (tests/test_tree_ldl.py: within
+Higham's bound).
 
 Why hand-written: MuJoCo factorises M this way (``mj_factorM``, sparse LᵀDL over the tree; MJX's
 sparse path too), but scalar by scalar with a loop over the dofs, which is 75 dependent steps
