@@ -203,9 +203,10 @@ LARGE_BATCH_ROUTE = "cholesky"
 
 # On the CPU, "auto" solves a batch of the body's mass matrices (``spd_solve(tree_sparse=True)``
 # under ``vmap``) by the tree (``dnd_jax.tree_ldl``) instead of one LAPACK call per matrix; one
-# matrix still goes to LAPACK. 2-core dev CPU, 2026-12-14 (benchmarks/NOTES.md), batched rollout
-# per call, Cholesky → tree: fwd+bwd 8 windows 219–246 → 107–157 ms, 64 windows 1 550 → 823 ms;
-# fwd 64 windows 245–257 → 216–219 ms; at batch 1 LAPACK is faster (4.9 against 8.1 ms).
+# matrix still goes to LAPACK (one call, where the tree is ≈ 30 small dispatched ops). 2-core
+# dev CPU, 2026-12-14, the benchmark's same-run A/B (benchmarks/cpu-2core-2026-12-14-tree.json),
+# batched rollout per call, Cholesky → tree: fwd 8 windows 37.8 → 33.7 ms, 64 windows 326 → 240
+# ms; fwd+bwd 8 windows 230 → 148 ms, 64 windows 2 054 → 1 121 ms.
 CPU_BATCHED_TREE = True
 
 

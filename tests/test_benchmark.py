@@ -236,13 +236,16 @@ def test_the_batch_solve_route_is_timed_beside_the_default(monkeypatch):
         bi, bs = timing.batch_windows(win[0], win[1], 2, seed=1)
         args = lambda b: (body, timing.to_device(bi, jnp.float64), timing.to_device(bs, jnp.float64))  # noqa: E731
         rows = [{"batch": 1, "median_ms": 1.0}, {"batch": 2, "median_ms": 2.0}]
+        defaults = linalg.CPU_BATCHED_TREE, linalg.LARGE_BATCH_ROUTE
         assert timing._batched_route_toggle(kernel_cfg, args, rows, bcfg) == {}  # 2 ≤ 256
         assert timing._batched_route_toggle(bcfg.rollout_config().replace(solve_kernel="xla"), args, rows, bcfg) == {}
         cpu = timing._batched_route_toggle(bcfg.rollout_config(), args, rows, bcfg, grad=True)
         monkeypatch.setattr(linalg, "KERNEL_MAX_BATCH", 1)
         gpu = timing._batched_route_toggle(kernel_cfg, args, rows, bcfg)
-    assert linalg.CPU_BATCHED_TREE is True and linalg.LARGE_BATCH_ROUTE == "cholesky"  # restored
-    for out, want in ((cpu, "cholesky_route_fwd_bwd"), (gpu, "tree_route")):
+    assert (linalg.CPU_BATCHED_TREE, linalg.LARGE_BATCH_ROUTE) == defaults  # restored
+    cpu_want = ("cholesky" if defaults[0] else "tree") + "_route_fwd_bwd"
+    gpu_want = next(r for r in linalg.LARGE_BATCH_ROUTES if r != defaults[1]) + "_route"
+    for out, want in ((cpu, cpu_want), (gpu, gpu_want)):
         (name, (fig,)), = out.items()
         assert name == want and fig["batch"] == 2 and fig["frames_per_s"] > 0 and "error" not in fig, out
         table = timing._batched_opt_in_lines({"batched_opt_in": out})
