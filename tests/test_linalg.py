@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from jax.scipy.linalg import cho_solve as jsl_cho_solve
 
-from dnd_jax import body as body_lib
 from dnd_jax import constants as C
 from dnd_jax import linalg, linalg_pallas
 
