@@ -64,7 +64,7 @@ class Plan:
     ``pair``   dict (k, i) → block index of (k, i), i ∈ anc(k), ordered by k's depth, deepest first
     ``rows``, ``cols``  (n_blocks,)  node row and column of each block (rows deeper)
     ``levels``  tuple over depths, deepest first, of per-depth index tables (``plan``)
-    ``d_order`` (25,) where node k's D⁻¹ block is in the levels' order (root last)
+    ``d_order`` (25,) where node k's factor l_k is in the levels' order (root last)
     """
 
     pair: dict = struct.field(pytree_node=False)
@@ -72,7 +72,7 @@ class Plan:
     cols: np.ndarray = struct.field(pytree_node=False)
     levels: tuple = struct.field(pytree_node=False)
     n_pairs: int = struct.field(pytree_node=False)
-    d_order: np.ndarray = struct.field(pytree_node=False)  # (25,) node k's row in the levels' D⁻¹ blocks
+    d_order: np.ndarray = struct.field(pytree_node=False)
 
 
 def _padded(groups: list[list[int]], fill: int) -> np.ndarray:
@@ -112,11 +112,11 @@ def plan() -> Plan:
     levels = []
     for d in range(int(depth.max()), 0, -1):
         nodes = [k for k in order if depth[k] == d]
-        pairs = [pair[(k, i)] - N_NODES for k in nodes for i in anc[k]]  # this depth's L blocks
+        pairs = [pair[(k, i)] - N_NODES for k in nodes for i in anc[k]]  # this depth's G blocks
         first = pairs[0]
-        assert pairs == list(range(first, first + len(pairs)))  # contiguous: L is one concat
+        assert pairs == list(range(first, first + len(pairs)))  # contiguous: G is one concatenation
         owner = np.repeat(np.arange(len(nodes)), d)  # the node (of ``nodes``) of each pair
-        # Schur updates M_ij −= M_kiᵀ L_kj over (k, i, j): the two pairs and the target block.
+        # Schur updates M_ij −= G_kiᵀ G_kj over (k, i, j): the two pairs and the target block.
         tri_a, tri_b, tri_t = [], [], []
         for k in nodes:
             for a, i in enumerate(anc[k]):
@@ -125,11 +125,10 @@ def plan() -> Plan:
                     tri_b.append(pair[(k, j)] - N_NODES - first)
                     tri_t.append(block(i, j))
         upd_targets, upd_sum = _sum_plan(tri_t, len(tri_t))
-        # Forward sweep Y_i −= L_kiᵀ Y_k: per pair, its ancestor i as the target.
+        # Forward sweep b_i −= G_kiᵀ y_k: per pair, its ancestor i as the target.
         fwd_targets, fwd_sum = _sum_plan([i for k in nodes for i in anc[k]], len(pairs))
         levels.append(dict(
             nodes=np.asarray(nodes, dtype=np.int32), first=first, n=len(pairs), owner=owner,
-            pair_node=np.asarray([k for k in nodes for _ in anc[k]], dtype=np.int32),
             anc=np.asarray([anc[k] for k in nodes], dtype=np.int32),  # (|nodes|, d)
             tri_a=np.asarray(tri_a, dtype=np.int32), tri_b=np.asarray(tri_b, dtype=np.int32),
             upd_targets=upd_targets, upd_sum=upd_sum, fwd_targets=fwd_targets, fwd_sum=fwd_sum))
@@ -194,7 +193,7 @@ def factor(M) -> Factor:
         lk = _chol3(blk[lv["nodes"]])  # (|nodes|, 3, 3): these diagonal blocks are final
         Mk = blk[N_NODES + lv["first"]:N_NODES + lv["first"] + lv["n"]]  # (n, 3, 3) M_ki, final
         Gk = _lower_solve3(lk[lv["owner"]], Mk)  # G_ki = l_k⁻¹ M_ki
-        U = jnp.swapaxes(Gk[lv["tri_a"]], -1, -2) @ Gk[lv["tri_b"]]  # G_kiᵀ G_kj = M_kiᵀ D_k⁻¹ M_kj
+        U = jnp.swapaxes(Gk[lv["tri_a"]], -1, -2) @ Gk[lv["tri_b"]]  # G_kiᵀ G_kj = M_kiᵀ M_kk⁻¹ M_kj (M_kk after its updates)
         U = jnp.concatenate([U, jnp.zeros((1, NODE, NODE), U.dtype)])
         blk = blk.at[lv["upd_targets"]].add(-jnp.sum(U[lv["upd_sum"]], axis=1),
                                            indices_are_sorted=True, unique_indices=True)
