@@ -449,18 +449,23 @@ def _finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
-    """``measure``'s figures for an opt-in kernel, or ``{"error": …}`` where it fails to compile
-    or run (an experimental kernel must not cost the rest of the run) or its motion is not
-    finite (then its figures are dropped)."""
+def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig) -> tuple[dict, Callable | None]:
+    """``measure``'s figures and executable for an opt-in kernel, or ``({"error": …}, None)``
+    where it fails to compile or run (an experimental kernel must not cost the rest of the run)
+    or its motion is not finite (then its figures are dropped)."""
     try:
         fig, compiled = measure(fn, args, bcfg)
         finite = _finite(compiled(*args))
     except Exception as e:  # noqa: BLE001 — recorded, not hidden
-        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}, None
     if not finite:
-        return {"error": "the motion is not finite (NaN or inf)"}
-    return fig
+        return {"error": "the motion is not finite (NaN or inf)"}, None
+    return fig, compiled
+
+
+def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
+    """``_measure_opt_in_compiled``'s figures (or its error)."""
+    return _measure_opt_in_compiled(fn, args, bcfg)[0]
 
 
 def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
@@ -516,11 +521,10 @@ def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], ro
     try:
         fn = batched(rollout_fn(cfg), grad)
         for b in big:
-            fig = _measure_opt_in(fn, args(b), bcfg)
-            if "median_ms" in fig:
+            fig, compiled = _measure_opt_in_compiled(fn, args(b), bcfg)
+            if compiled is not None:
                 _add_rates(fig, b, bcfg.T)
                 if bcfg.profile and not grad and b == big[-1]:
-                    compiled = jax.jit(fn).lower(*args(b)).compile()  # a cache hit after the timing's
                     fig["profile"] = prof.profile_calls(lambda: _block(compiled(*args(b))))
             else:
                 fig["batch"] = b
