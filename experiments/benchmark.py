@@ -52,6 +52,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "(the networks and infer only)")
     p.add_argument("--no-grad", action="store_true", help="skip fwd+bwd of the rollout")
     p.add_argument("--no-model-grad", action="store_true", help="skip fwd+bwd of the whole model window")
+    p.add_argument("--train-batch", type=int, default=None,
+                   help=f"windows per step of the training-step figure ({d.train_batch}; 0 skips it)")
     p.add_argument("--profile", action="store_true", help="add a profiler summary of the batch-1 and the "
                    "largest batched rollout, the model window and infer (dnd_jax.bench.profile)")
     p.add_argument("--quick", action="store_true", help="tiny run for tests (T = 4, batch 1 and 2, float64)")
@@ -67,7 +69,8 @@ def bench_config(args: argparse.Namespace) -> timing.BenchConfig:
                                      batch_sizes=args.batch_sizes, grad_batch_sizes=args.grad_batch_sizes,
                                      model_batch_sizes=args.model_batch_sizes,
                                      max_call_s=args.max_call_s, repeats=args.repeats,
-                                     budget_s=args.budget_s, peers=args.peers).items() if v is not None}
+                                     budget_s=args.budget_s, peers=args.peers,
+                                     train_batch=args.train_batch).items() if v is not None}
     if args.no_model:
         changes["model"] = False
     if args.no_rollout:

@@ -5,8 +5,8 @@ References nobody here wrote: MuJoCo C (the peers' dynamics), daqp through qpsol
 peers' QP), cvxpy + Clarabel (the paper's SOCP), PyTorch (the eager peer). The benchmark runs
 once per module on the quick config (T = 4, batch 1 and 2, float64) and the two tests that read
 its result are ``slow``: cold, that run compiles the rollout, its gradient (≈ 2.5 min alone on
-the 2-core dev CPU), the networks, the model window and ``infer`` (≈ 9 min in all; seconds with
-the persistent compilation cache warm). The NumPy/cvxpy tests below are fast.
+the 2-core dev CPU), the networks, the model window, ``infer`` and the training step on two
+windows (≈ 1 min more; ≈ 10 min in all; seconds with the persistent compilation cache warm). The NumPy/cvxpy tests below are fast.
 """
 
 import json
@@ -24,7 +24,7 @@ from experiments import benchmark
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "quick.json"
-    res = benchmark.main(["--quick", "--profile", "--out", str(out)])
+    res = benchmark.main(["--quick", "--profile", "--train-batch", "2", "--out", str(out)])
     return res, json.loads(out.read_text())
 
 
@@ -58,10 +58,15 @@ def test_json_has_every_figure(result):
     if "median_ms" in model["infer"]:
         lv = model["infer"]["long_video"]
         assert lv["video"][0] == lv["windows"] * 4 and lv["per_window_ms"] == pytest.approx(lv["median_ms"] / lv["windows"])
+    # The dynamics stage's training step as experiments.train compiles it, on 2 windows.
+    ts = model["train_step"]
+    assert ts["batch"] == 2 and ts["T"] == 4 and ts["compile_s"] > 0
+    assert ts["windows_per_s"] == pytest.approx(2 / (ts["median_ms"] / 1e3))
     floor = js["peers"]["mujoco_c_mj_step_floor"]
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
     assert "rollout, batch 1" in table and "peers" in table and "mj_step" in table
+    assert "train step" in table and "per step of 2 windows" in table
     if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
         assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
         assert "with horn_kabsch" in table
@@ -259,10 +264,33 @@ def test_bad_config_raises():
         timing.BenchConfig(peers=("mujoco_c", "matlab"))
     with pytest.raises(ValueError, match="batch_sizes"):
         timing.BenchConfig(batch_sizes=(0,))
+    with pytest.raises(ValueError, match="train_batch"):
+        timing.BenchConfig(train_batch=-1)
+    with pytest.raises(ValueError, match="T: expected at most"):
+        timing.sample_train_batch(2, 10_000)
     with pytest.raises(ValueError, match="contact_mode"):
         mj = timing.template_mj_model()
         inputs, init = timing.stance_window(mj, 3)
         peers.mujoco_c_rollout(mj, inputs, init, timing.BenchConfig().rollout_config().replace(contact_mode="gumbel"))
+
+
+def test_training_windows_are_cuts_of_the_sample_clip():
+    """The training-step figure's batch: ``train.BATCH_KEYS``, each window T consecutive frames
+    of the shipped clip's ground truth (the file, read here on its own)."""
+    from dnd_jax import train as train_lib
+
+    gt = np.load(timing.SAMPLE_GT)
+    frames = gt["q_cam"].shape[0]
+    n, T = 9, 16  # more windows than the clip holds: they wrap around
+    b = timing.sample_train_batch(n, T)
+    assert set(b) == set(train_lib.BATCH_KEYS)
+    for k, v in b.items():
+        assert v.shape[0] == n and v.dtype == (bool if gt[k].dtype == bool else np.float32), k
+    for i in range(n):
+        s = int(np.flatnonzero(np.all(gt["q_cam"][:frames - T + 1, None] == b["q_cam"][i, :1], axis=(1, 2)))[0])
+        for k in ("q_cam", "trans_world", "R_cam", "contacts", "joints_cam"):
+            np.testing.assert_array_equal(b[k][i], gt[k][s:s + T].astype(b[k].dtype), err_msg=k)
+        np.testing.assert_array_equal(b["betas"][i], gt["betas"].astype(np.float32))
 
 
 def test_sections_can_be_left_out():

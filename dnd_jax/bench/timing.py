@@ -20,6 +20,10 @@ Method
   table is the latency figure itself.
 - **Forward + backward**: ``jax.value_and_grad`` of a scalar loss of the outputs (mean squared
   world joints and root trajectory) with respect to every input leaf of the window.
+- **Training step** (``bench_train_step``, ``train_batch`` windows): the step
+  ``experiments.train`` compiles for its dynamics stage (``train.make_train_step``: noisy
+  q_kin, DyNet + PD, the rollout in training mode, the losses, their gradient, Adam), on
+  windows cut from the shipped sample clip; its compile is what a training run waits for first.
 - **Peers** (``dnd_jax.bench.peers``, ``torch_peer``): after ours, in the same process on the
   CPU, on the same window; each is first checked against ours (or, for the paper's SOCP,
   against a direct cvxpy solve of the same problem) in ``check_dtype`` (float64), with the
@@ -46,6 +50,7 @@ import platform
 import statistics
 import time
 from importlib import metadata
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
@@ -90,6 +95,7 @@ class BenchConfig:
     model_grad: bool = True           # fwd+bwd of the whole model window (its compile is the slowest)
     grad: bool = True                 # fwd+bwd of the rollout (batch 1 and grad_batch_sizes)
     model_batch_sizes: tuple = (1, 8, 64, 256)  # windows per call for the networks and the whole model
+    train_batch: int = 32             # windows per step of the training-step figure (the paper's 32; 0: skip it)
     config: str = "small"             # network config: "small" (CPU) or "paper" (GPU)
     seed: int = 0
     profile: bool = False             # a profiler summary (``bench.profile``) of the batch-1 rollout,
@@ -113,6 +119,8 @@ class BenchConfig:
         if self.contact_mode not in peers.PEER_CONTACT_MODES:
             raise ValueError(f"contact_mode: expected one of {peers.PEER_CONTACT_MODES} (the peers "
                              f"cannot reproduce Gumbel draws), got {self.contact_mode!r}")
+        if not isinstance(self.train_batch, int) or self.train_batch < 0:
+            raise ValueError(f"train_batch: expected an int ≥ 0 (0 skips the training step), got {self.train_batch!r}")
         if self.min_repeats < 1 or self.repeats < self.min_repeats:
             raise ValueError(f"repeats, min_repeats: expected repeats ≥ min_repeats ≥ 1, got "
                              f"{self.repeats}, {self.min_repeats}")
@@ -124,7 +132,7 @@ class BenchConfig:
         three repeats."""
         base = dict(T=4, dtype="float64", batch_sizes=(1, 2), grad_batch_sizes=(1,),
                     model_batch_sizes=(1, 2), repeats=3, min_repeats=2, budget_s=2.0, warmup=1, peer_repeats=2, breakdown=False,
-                    model_grad=False)
+                    model_grad=False, train_batch=0)
         base.update(changes)
         return cls(**base)
 
@@ -862,7 +870,61 @@ def bench_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda part: N
         save(res)
     res["forward_window"], res["infer"] = _bench_full_model(
         bcfg, save=lambda fw: save({**res, "forward_window": fw}))
+    if bcfg.train_batch:
+        save(res)
+        res["train_step"] = bench_train_step(bcfg)
     return res
+
+
+SAMPLE_GT = Path(__file__).resolve().parent.parent / "assets" / "sample" / "walk_sample_gt.npz"
+
+
+def sample_train_batch(n: int, T: int) -> dict:
+    """n training windows of T frames (``train.BATCH_KEYS``) cut from the shipped sample clip's
+    ground truth, the clip's windows repeated as needed (timing only: their content sets no
+    figure).  → {key: (n, ...) float32 / bool}"""
+    from dnd_jax import train as train_lib
+
+    gt = dict(np.load(SAMPLE_GT))
+    frames = gt["q_cam"].shape[0]
+    if T > frames:
+        raise ValueError(f"T: expected at most the sample clip's {frames} frames, got {T}")
+    starts = [(i * T) % (frames - T + 1) for i in range(n)]
+    out = {}
+    for k in train_lib.BATCH_KEYS:
+        if k in ("betas", "K"):
+            arr = np.stack([gt[k]] * n)
+        else:
+            arr = np.stack([gt[k][s:s + T] for s in starts])
+        out[k] = arr if arr.dtype == bool else arr.astype(np.float32)
+    return out
+
+
+def bench_train_step(bcfg: BenchConfig) -> dict:
+    """The dynamics stage's training step as ``experiments.train`` compiles it
+    (``train.make_train_step``: noisy q_kin → DyNet + PD → the rollout in training mode → the
+    losses → their gradient → Adam), on ``bcfg.train_batch`` windows of the sample clip: compile
+    time and time per step (``measure``; its ``jit`` holds the step's own, so the donation of
+    the parameters does not apply and every timed call reuses the same ones).  → figures, or
+    {"skipped": why}"""
+    try:
+        from dnd_jax import model as M
+        from dnd_jax import train as train_lib
+    except ImportError as e:
+        return {"skipped": f"model not available: {e}"}
+    B = bcfg.train_batch
+    with jax.enable_x64(bcfg.dtype == "float64"):
+        dtype = DTYPES[bcfg.dtype]
+        mcfg = getattr(M.ModelConfig, bcfg.config)().replace(window=bcfg.T)
+        tc = train_lib.TrainConfig(batch_size=B)
+        opt = train_lib.make_optimizer(tc, total_steps=1000)
+        params = M.init_params(jax.random.PRNGKey(bcfg.seed), mcfg, dtype)
+        batch = {k: jnp.asarray(v, dtype) if v.dtype != bool else jnp.asarray(v)
+                 for k, v in sample_train_batch(B, bcfg.T).items()}
+        step = train_lib.make_train_step(mcfg, tc, opt)
+        fig, _ = measure(step, (params, opt.init(params), batch, jax.random.key(bcfg.seed)), bcfg)
+    fig = {k: v for k, v in fig.items() if k != "dispatch_ms"}
+    return {"batch": B, "T": bcfg.T, **fig, "windows_per_s": B / (fig["median_ms"] / 1e3)}
 
 
 def _count(params) -> int:
@@ -1219,6 +1281,13 @@ def _format_model(res: dict) -> str:
                 if "stopped" not in r and r["batch"] > 1:
                     lines.append(f"  {'':12s} batch {r['batch']:5d}: {r['per_window_ms']:9.3f} ms/window, "
                                  f"{r['frames_per_s']:10.0f} frames/s")
+        ts = model.get("train_step", {})
+        if "skipped" in ts:
+            lines.append(f"  train step   {ts['skipped']}")
+        elif "median_ms" in ts:
+            lines.append(f"  {'train step':12s} {ts['median_ms']:9.3f} ms per step of {ts['batch']} windows "
+                         f"(compile {ts['compile_s']:.1f} s), {ts['windows_per_s']:.1f} windows/s "
+                         "(the dynamics stage: DyNet + PD + rollout, fwd+bwd, Adam)")
         inf = model.get("infer", {})
         if "skipped" in inf:
             lines.append(f"  infer        {inf['skipped']}")
@@ -1234,6 +1303,6 @@ def _format_model(res: dict) -> str:
 
 __all__ = ["BenchConfig", "CONFIGS", "DTYPES", "PEER_NAMES", "Timing", "batch_windows", "bench_model",
            "bench_step_parts", "template_mj_model",
-           "bench_peers", "bench_rollout", "batched", "environment", "format_table", "measure",
+           "bench_peers", "bench_rollout", "bench_train_step", "batched", "environment", "format_table", "measure",
            "one_step_cost", "peak_device_memory", "rollout_fn", "rollout_grad_fn", "run",
            "stance_window", "sweep", "time_calls", "to_device", "TOL_SAME_PROBLEM", "TOL_SOCP"]
