@@ -6,7 +6,8 @@ peers' QP), cvxpy + Clarabel (the paper's SOCP), PyTorch (the eager peer). The b
 once per module on the quick config (T = 4, batch 1 and 2, float64) and the two tests that read
 its result are ``slow``: cold, that run compiles the rollout, its gradient (≈ 2.5 min alone on
 the 2-core dev CPU), the networks, the model window, ``infer`` and the training step on two
-windows (≈ 1 min more; ≈ 10 min in all; seconds with the persistent compilation cache warm). The NumPy/cvxpy tests below are fast.
+windows (≈ 10 min in all; seconds with the persistent compilation cache warm). The NumPy/cvxpy
+tests below are fast.
 """
 
 import json
