@@ -63,11 +63,13 @@ def test_json_has_every_figure(result):
     ts = model["train_step"]
     assert ts["batch"] == 2 and ts["T"] == 4 and ts["compile_s"] > 0
     assert ts["windows_per_s"] == pytest.approx(2 / (ts["median_ms"] / 1e3))
+    if jax.default_backend() == "cpu":  # the CPU's batch route (the tree) beside the other one
+        assert "median_ms" in ts["batch_route_opt_in"]["cholesky_route"]
     floor = js["peers"]["mujoco_c_mj_step_floor"]
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
     assert "rollout, batch 1" in table and "peers" in table and "mj_step" in table
-    assert "train step" in table and "per step of 2 windows" in table
+    assert "train step" in table and "per step of 2 windows" in table and "with the cholesky route" in table
     if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
         assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
         assert "with horn_kabsch" in table

@@ -905,8 +905,9 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
     (``train.make_train_step``: noisy q_kin → DyNet + PD → the rollout in training mode → the
     losses → their gradient → Adam), on ``bcfg.train_batch`` windows of the sample clip: compile
     time and time per step (``measure``; its ``jit`` holds the step's own, so the donation of
-    the parameters does not apply and every timed call reuses the same ones).  → figures, or
-    {"skipped": why}"""
+    the parameters does not apply and every timed call reuses the same ones), and the same with
+    the batch solve route flipped (``batch_route_opt_in``, where ``_batched_route_setting``
+    acts on the step's batch).  → figures, or {"skipped": why}"""
     try:
         from dnd_jax import model as M
         from dnd_jax import train as train_lib
@@ -921,10 +922,33 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         params = M.init_params(jax.random.PRNGKey(bcfg.seed), mcfg, dtype)
         batch = {k: jnp.asarray(v, dtype) if v.dtype != bool else jnp.asarray(v)
                  for k, v in sample_train_batch(B, bcfg.T).items()}
-        step = train_lib.make_train_step(mcfg, tc, opt)
-        fig, _ = measure(step, (params, opt.init(params), batch, jax.random.key(bcfg.seed)), bcfg)
-    fig = {k: v for k, v in fig.items() if k != "dispatch_ms"}
-    return {"batch": B, "T": bcfg.T, **fig, "windows_per_s": B / (fig["median_ms"] / 1e3)}
+        args = (params, opt.init(params), batch, jax.random.key(bcfg.seed))
+        fig, _ = measure(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
+        out = {"batch": B, "T": bcfg.T, **_step_rate({k: v for k, v in fig.items() if k != "dispatch_ms"}, B)}
+        # The same run's A/B of the batch solve route (``_batched_route_setting``): the step's
+        # rollout gradient is batched, so the CPU's default (the tree) decides its compile too.
+        setting = _batched_route_setting(M.rollout_config(mcfg, True), dtype)
+        if setting is not None and B >= setting[3]:
+            from dnd_jax import linalg
+
+            name, before, flipped, _ = setting
+            setattr(linalg, name, flipped)
+            jax.clear_caches()
+            try:
+                alt, compiled = _measure_opt_in_compiled(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
+            finally:
+                setattr(linalg, name, before)
+                jax.clear_caches()
+            alt = {k: v for k, v in alt.items() if k != "dispatch_ms"}
+            tree = flipped is True or flipped == "tree"
+            out["batch_route_opt_in"] = {("tree_route" if tree else "cholesky_route"):
+                                         _step_rate(alt, B) if compiled is not None else alt}
+    return out
+
+
+def _step_rate(fig: dict, B: int) -> dict:
+    """A training-step figure with its windows per second."""
+    return {**fig, "windows_per_s": B / (fig["median_ms"] / 1e3)}
 
 
 def _count(params) -> int:
@@ -1288,6 +1312,11 @@ def _format_model(res: dict) -> str:
             lines.append(f"  {'train step':12s} {ts['median_ms']:9.3f} ms per step of {ts['batch']} windows "
                          f"(compile {ts['compile_s']:.1f} s), {ts['windows_per_s']:.1f} windows/s "
                          "(the dynamics stage: DyNet + PD + rollout, fwd+bwd, Adam)")
+            for name, f in ts.get("batch_route_opt_in", {}).items():
+                lines.append(f"  {'':12s} with the {name.removesuffix('_route')} route: "
+                             + (f"failed: {f['error']}" if "error" in f else
+                                f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
+                                f"{f['windows_per_s']:.1f} windows/s"))
         inf = model.get("infer", {})
         if "skipped" in inf:
             lines.append(f"  infer        {inf['skipped']}")
