@@ -43,6 +43,7 @@ Method
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import os
@@ -513,20 +514,14 @@ def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], ro
     measured again with that setting flipped: the same run's A/B for its default
     ({"tree_route" | "cholesky_route": [figures with batch and frames/s (or an error), the
     largest forward with a profile summary when ``bcfg.profile``]}), or {} where there is none."""
-    from dnd_jax import linalg
-
     setting = _batched_route_setting(cfg, DTYPES[bcfg.dtype])
     if setting is None:
         return {}
-    name, before, flipped, smallest = setting
-    big = [r["batch"] for r in rows if r.get("batch") and r["batch"] >= smallest and "median_ms" in r]
+    big = [r["batch"] for r in rows if r.get("batch") and r["batch"] >= setting[3] and "median_ms" in r]
     if not big:
         return {}
-    tree = flipped is True or flipped == "tree"
-    setattr(linalg, name, flipped)
-    jax.clear_caches()  # the scan's batched body is cached from the default's trace
     figs = []
-    try:
+    with _route_flipped(setting) as route:
         fn = batched(rollout_fn(cfg), grad)
         for b in big:
             fig, compiled = _measure_opt_in_compiled(fn, args(b), bcfg)
@@ -537,10 +532,24 @@ def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], ro
             else:
                 fig["batch"] = b
             figs.append(fig)
+    return {route + ("_fwd_bwd" if grad else ""): figs}
+
+
+@contextlib.contextmanager
+def _route_flipped(setting: tuple):
+    """Within: ``_batched_route_setting``'s ``setting`` flipped in ``linalg`` (JAX's caches
+    cleared on entry and exit: batched traces hold the route they were made with); yields the
+    flipped route's name, "tree_route" or "cholesky_route"."""
+    from dnd_jax import linalg
+
+    name, before, flipped, _ = setting
+    setattr(linalg, name, flipped)
+    jax.clear_caches()
+    try:
+        yield "tree_route" if flipped is True or flipped == "tree" else "cholesky_route"
     finally:
         setattr(linalg, name, before)
         jax.clear_caches()
-    return {("tree_route" if tree else "cholesky_route") + ("_fwd_bwd" if grad else ""): figs}
 
 
 def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], None] | None = None
@@ -923,32 +932,19 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         batch = {k: jnp.asarray(v, dtype) if v.dtype != bool else jnp.asarray(v)
                  for k, v in sample_train_batch(B, bcfg.T).items()}
         args = (params, opt.init(params), batch, jax.random.key(bcfg.seed))
-        fig, _ = measure(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
-        out = {"batch": B, "T": bcfg.T, **_step_rate({k: v for k, v in fig.items() if k != "dispatch_ms"}, B)}
+        out, _ = measure(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
+        _add_rates(out, B, bcfg.T)
+        out["T"] = bcfg.T
         # The same run's A/B of the batch solve route (``_batched_route_setting``): the step's
         # rollout gradient is batched, so the CPU's default (the tree) decides its compile too.
         setting = _batched_route_setting(M.rollout_config(mcfg, True), dtype)
         if setting is not None and B >= setting[3]:
-            from dnd_jax import linalg
-
-            name, before, flipped, _ = setting
-            setattr(linalg, name, flipped)
-            jax.clear_caches()
-            try:
+            with _route_flipped(setting) as route:
                 alt, compiled = _measure_opt_in_compiled(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
-            finally:
-                setattr(linalg, name, before)
-                jax.clear_caches()
-            alt = {k: v for k, v in alt.items() if k != "dispatch_ms"}
-            tree = flipped is True or flipped == "tree"
-            out["batch_route_opt_in"] = {("tree_route" if tree else "cholesky_route"):
-                                         _step_rate(alt, B) if compiled is not None else alt}
+            if compiled is not None:
+                _add_rates(alt, B, bcfg.T)
+            out["batch_route_opt_in"] = {route: alt}
     return out
-
-
-def _step_rate(fig: dict, B: int) -> dict:
-    """A training-step figure with its windows per second."""
-    return {**fig, "windows_per_s": B / (fig["median_ms"] / 1e3)}
 
 
 def _count(params) -> int:
