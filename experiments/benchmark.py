@@ -52,6 +52,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "(the networks and infer only)")
     p.add_argument("--no-grad", action="store_true", help="skip fwd+bwd of the rollout")
     p.add_argument("--no-model-grad", action="store_true", help="skip fwd+bwd of the whole model window")
+    p.add_argument("--no-variants", action="store_true", help="skip the batch-1 rollout's same-run variants "
+                   "(each speed setting undone, each opt-in kernel): the default program only")
+    p.add_argument("--no-breakdown", action="store_true", help="skip the timing of one step's parts")
     p.add_argument("--train-batch", type=int, default=None,
                    help=f"windows per step of the training-step figure ({d.train_batch}; 0 skips it)")
     p.add_argument("--profile", action="store_true", help="add a profiler summary of the batch-1 and the "
@@ -79,6 +82,10 @@ def bench_config(args: argparse.Namespace) -> timing.BenchConfig:
         changes["grad"] = False
     if args.no_model_grad:
         changes["model_grad"] = False
+    if args.no_variants:
+        changes["variants"] = False
+    if args.no_breakdown:
+        changes["breakdown"] = False
     if args.profile:
         changes["profile"] = True
     return base.replace(**changes)

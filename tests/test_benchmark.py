@@ -10,6 +10,7 @@ windows (≈ 10 min in all; seconds with the persistent compilation cache warm).
 tests below are fast.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -304,6 +305,36 @@ def test_sections_can_be_left_out():
     table = timing.format_table(res)
     assert "rollout and peers: not requested" in table and "not requested (model=False)" in table
     json.dumps(res)
+
+
+def test_batch1_variants_can_be_left_out(monkeypatch):
+    """``--no-variants``: the batch-1 rollout is timed with the default program only — no config
+    with a speed setting undone, no opt-in kernel — and the JSON and the table say so; without
+    it both kinds are timed. (Pretending there are one of each, as on a GPU; ``measure`` and the
+    batched sweep stubbed: what is checked is which programs get timed.)"""
+    bcfg = benchmark.bench_config(benchmark.parse_args(["--quick", "--no-variants", "--no-breakdown"]))
+    assert not bcfg.variants and not bcfg.breakdown
+    cfg = bcfg.rollout_config()
+    monkeypatch.setattr(timing, "_backend_settings", lambda c, d=None: ({"solve_kernel": "pallas"}, {"xla_solve": cfg}))
+    monkeypatch.setattr(timing, "_opt_in_settings", lambda c, d=None: {"pallas_solve": cfg})
+    timed = []
+    fig = {"compile_s": 0.0, "median_ms": 1.0, "p90_ms": 1.0, "host_ms": 0.0}
+    monkeypatch.setattr(timing, "measure", lambda f, a, b: (timed.append(f) or dict(fig), None))
+    monkeypatch.setattr(timing, "_measure_opt_in", lambda f, a, b: timed.append(f) or dict(fig))
+    monkeypatch.setattr(timing, "sweep", lambda *a, **k: [])
+    monkeypatch.setattr(timing, "_batched_route_toggle", lambda *a, **k: {})
+    mj = timing.template_mj_model()
+    win = timing.stance_window(mj, T=bcfg.T)
+    lean, _ = timing.bench_rollout(bcfg.replace(grad=False), mj, win)
+    n_lean = len(timed)
+    full, _ = timing.bench_rollout(bcfg.replace(grad=False, variants=True), mj, win)
+    assert n_lean == 2 and len(timed) - n_lean == 4  # with and without the QP; + one undone, one opt-in
+    assert "batch1_without" not in lean and "batch1_opt_in" not in lean and "skipped" in lean["batch1_variants"]
+    assert set(full["batch1_without"]) == {"xla_solve"} and set(full["batch1_opt_in"]) == {"pallas_solve"}
+    assert "batch1_variants" not in full
+    res = {"environment": timing.environment(), "config": dataclasses.asdict(bcfg), "rollout": lean,
+           "peers": {}, "model": {"skipped": "not requested (model=False)"}}
+    assert "fwd, variants" in timing.format_table(res) and "not requested (variants=False)" in timing.format_table(res)
 
 
 def test_a_run_cut_short_keeps_its_finished_model_stages(monkeypatch):

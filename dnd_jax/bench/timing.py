@@ -93,6 +93,9 @@ class BenchConfig:
     model: bool = True                # time the networks and infer (guarded: may be skipped)
     rollout: bool = True              # time the rollout, its parts and the peers (False: the model only)
     breakdown: bool = True            # time one step's parts apart (dynamics quantities, the QP)
+    variants: bool = True             # time batch 1 again with each speed setting undone and with
+                                      # each opt-in kernel (False: the default program only, for
+                                      # short device runs)
     model_grad: bool = True           # fwd+bwd of the whole model window (its compile is the slowest)
     grad: bool = True                 # fwd+bwd of the rollout (batch 1 and grad_batch_sizes)
     model_batch_sizes: tuple = (1, 8, 64, 256)  # windows per call for the networks and the whole model
@@ -577,10 +580,13 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
                                                 (body, inputs, init), bcfg)
             out["batch1_no_qp"] = {"fwd": fig}
         out["settings"], variants = _backend_settings(cfg, dtype)
+        if not bcfg.variants:
+            out["batch1_variants"] = {"skipped": "not requested (variants=False)"}
+            variants = {}
         if variants:  # the same program without this backend's speed settings, in the same run
             out["batch1_without"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
                                      for name, c in variants.items()}
-        opt_in = _opt_in_settings(cfg, dtype)
+        opt_in = _opt_in_settings(cfg, dtype) if bcfg.variants else {}
         if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
             out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg)
                                     for name, c in opt_in.items()}
@@ -1190,6 +1196,8 @@ def format_table(res: dict) -> str:
     if "batch1_no_qp" in ro:
         f = ro["batch1_no_qp"]["fwd"]
         lines.append(f"  {'fwd, no QP':32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
+    if "batch1_variants" in ro:
+        lines.append(f"  {'fwd, variants':32s} {ro['batch1_variants']['skipped']}")
     for name, f in ro.get("batch1_without", {}).items():
         lines.append(f"  {'fwd, ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
     for name, f in ro.get("batch1_opt_in", {}).items():
