@@ -196,7 +196,9 @@ KERNEL_MAX_BATCH: int | None = 256
 # Where a Pallas route's batch over KERNEL_MAX_BATCH goes: "cholesky" (the library route: one
 # batched cuSOLVER factorisation and two cuBLAS triangular solves) or "tree" (the block
 # factorisation over the body's tree, ``dnd_jax.tree_ldl``: no fill-in, ≈ 5× fewer
-# multiply-adds, 1 296 of M's 5 625 entries read).
+# multiply-adds, 1 296 of M's 5 625 entries read). The tree is slower on an H100 (same-run A/B,
+# benchmarks/gpu-nvidia-h100-80gb-hbm3-2026-12-15-tree-ab.json and -large.json: batched rollout
+# 1.86 against 1.92 M frames/s at 16 384 windows, 1.90 against 1.93 M at 32 768), so it stays opt-in.
 LARGE_BATCH_ROUTES = ("cholesky", "tree")
 LARGE_BATCH_ROUTE = "cholesky"
 
