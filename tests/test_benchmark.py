@@ -312,8 +312,10 @@ def test_batch1_variants_can_be_left_out(monkeypatch):
     with a speed setting undone, no opt-in kernel — and the JSON and the table say so; without
     it both kinds are timed. (Pretending there are one of each, as on a GPU; ``measure`` and the
     batched sweep stubbed: what is checked is which programs get timed.)"""
-    bcfg = benchmark.bench_config(benchmark.parse_args(["--quick", "--no-variants", "--no-breakdown"]))
-    assert not bcfg.variants and not bcfg.breakdown
+    flags = benchmark.bench_config(benchmark.parse_args(["--no-variants", "--no-breakdown"]))
+    assert not flags.variants and not flags.breakdown
+    assert timing.BenchConfig().variants and timing.BenchConfig().breakdown  # the defaults time both
+    bcfg = timing.BenchConfig.quick(variants=False)
     cfg = bcfg.rollout_config()
     monkeypatch.setattr(timing, "_backend_settings", lambda c, d=None: ({"solve_kernel": "pallas"}, {"xla_solve": cfg}))
     monkeypatch.setattr(timing, "_opt_in_settings", lambda c, d=None: {"pallas_solve": cfg})
