@@ -580,13 +580,13 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
                                                 (body, inputs, init), bcfg)
             out["batch1_no_qp"] = {"fwd": fig}
         out["settings"], variants = _backend_settings(cfg, dtype)
+        opt_in = _opt_in_settings(cfg, dtype)
         if not bcfg.variants:
             out["batch1_variants"] = {"skipped": "not requested (variants=False)"}
-            variants = {}
+            variants, opt_in = {}, {}
         if variants:  # the same program without this backend's speed settings, in the same run
             out["batch1_without"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
                                      for name, c in variants.items()}
-        opt_in = _opt_in_settings(cfg, dtype) if bcfg.variants else {}
         if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
             out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg)
                                     for name, c in opt_in.items()}
