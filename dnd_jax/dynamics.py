@@ -19,6 +19,9 @@ name             shape              meaning
 ``xmat``         (24, 3, 3)         body orientations
 ``inertia``      (24, 3, 3)         each body's inertia tensor about its COM, in q's frame
                                     (``R I_i Rᵀ``, supplement Eq. 15)
+``crb_s``        (75, 6)            each dof's spatial axis s_k = (ω, v_O) (below; ``quantities``
+                                    only, None from ``quantities_mjx``)
+``crb_y``        (75, 6)            Y_k = I^c_{b(k)} s_k: with s, M's factors (``mass_matvec``)
 ===============  =================  ==========================================================
 
 **Sources.** ``quantities`` and the functions below it: the fixed-tree kinematics and
@@ -34,8 +37,11 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
   ``I^c_b = Σ_{d ∈ subtree(b)} I_O,d`` (one product with the static descendant matrix),
   ``M_kl = s_kᵀ I^c_{b(l)} s_l`` where k's body is l's or an ancestor of it, its transpose
   where l's is k's ancestor, and 0 between branches (Featherstone 2008, ch. 6: M has the tree's
-  sparsity). One 75 × 6 × 75 product instead of Eq. 1's 24 products of (6, 75) Jacobians:
-  ≈ 14× fewer multiplications;
+  sparsity). With Y_k = I^c_{b(k)} s_k, every entry is a 6-term dot product of two rows of the
+  (75, 6) factors s and Y — ≈ 14× fewer multiplications than Eq. 1's 24 products of (6, 75)
+  Jacobians — formed in one elementwise pass, each entry of the lower triangle from the same
+  products as its upper mirror, so M is exactly symmetric; ``mass_matvec`` gives M v from the
+  two factors without M;
 * the bias by Newton–Euler at each COM with q̈ = 0 (what ``mj_rne`` computes): with
   ``v = J q̇``, ``ω = J_r q̇`` and the velocity-product accelerations ``J̇ q̇``, ``J̇_r q̇`` (the
   forward-mode derivative of ``q ↦ J(q) q̇`` along q̇),
@@ -81,6 +87,8 @@ class Quantities:
     joints: jax.Array    # (24, 3)
     xmat: jax.Array      # (24, 3, 3)
     inertia: jax.Array   # (24, 3, 3)
+    crb_s: jax.Array | None = None  # (75, 6) M's factors (``mass_matvec``), ``quantities`` only
+    crb_y: jax.Array | None = None  # (75, 6)
 
 
 ANG = slice(0, 3)  # MJX's 6D motion vectors (cdof, cvel): angular part first ...
@@ -233,33 +241,46 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
         return (pos.jac_com @ qd, pos.jacr_com @ qd), pos
 
     (_, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
-    mass, M = _mass_matrix(body, pos)
+    mass, M, s_axes, Y = _mass_matrix(body, pos)
     jac, jacr, inertia = pos.jac_com, pos.jacr_com, pos.inertia
     force = mass[:, None] * (dv - g)  # Newton at each COM
     torque = matvec3(inertia, dw) + jnp.cross(w, matvec3(inertia, w))  # Euler
     bias = jnp.einsum("bik,bi->k", jac, force) + jnp.einsum("bik,bi->k", jacr, torque)
     return Quantities(M=M, bias=bias, com=pos.com, mass=mass, jac_com=jac, jacr_com=jacr,
                       jac_site=pos.jac_site, site_pos=pos.site_pos, joints=pos.frames.pos,
-                      xmat=pos.frames.rot, inertia=inertia)
+                      xmat=pos.frames.rot, inertia=inertia, crb_s=s_axes, crb_y=Y)
 
 
 @functools.lru_cache(maxsize=None)
 def _crb_structure():
     """Static index sets of the composite-rigid-body form (module docstring), from the fixed tree:
     ``desc`` (24, 24) d ∈ subtree(b) as ``desc[b, d]``; ``upper`` (75, 75) k's body is l's or an
-    ancestor of it."""
+    ancestor of it; ``direct`` (75, 75) the entries formed as s_k · Y_l (``upper`` but for the
+    strict lower triangle of each body's own block), the others of the tree's pattern as Y_k · s_l
+    (``mirror``): the same products as their transposed entry's, so M is exactly symmetric."""
     tree = kt.structure()
-    return kt.ancestors(tree.parent).T, tree.carries[tree.dof_body, :].T
+    upper = tree.carries[tree.dof_body, :].T
+    direct = upper & ~(upper.T & np.tri(C.NQ, k=-1, dtype=bool))
+    return kt.ancestors(tree.parent).T, upper, direct, upper.T & ~direct
 
 
-def _mass_matrix(body: Body, pos: kt.Positions):
-    """Body masses (24,) and M (75, 75) of Eq. 1 plus MuJoCo's armature, by its composite-rigid-
-    body form (module docstring) from the dofs' world axes and anchors, the COMs and the world
-    inertias."""
+def _dot6(a, b):
+    """Σ_i a_i b_i over the last axis of size 6, written out (one elementwise expression to XLA,
+    the same rounding for (a, b) and (b, a)).  (..., 6) × (..., 6) → (...)"""
+    out = a[..., 0] * b[..., 0]
+    for i in range(1, 6):
+        out = out + a[..., i] * b[..., i]
+    return out
+
+
+def _crb_axes(body: Body, pos: kt.Positions):
+    """The composite-rigid-body form's two factors (module docstring): every dof's spatial axis
+    s_k = (ω, v_O) and Y_k = I^c_{b(k)} s_k, from the dofs' world axes and anchors, the COMs and
+    the world inertias; and the body masses.  → (75, 6), (75, 6), (24,)"""
     m = body.model
     dt = m.body_mass.dtype
     mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
-    desc, upper = _crb_structure()
+    desc = _crb_structure()[0]
     tree = kt.structure()
     cx = skew(pos.com)  # (24, 3, 3) [c]ₓ
     mc = mass[:, None, None] * cx
@@ -271,9 +292,42 @@ def _mass_matrix(body: Body, pos: kt.Positions):
     fr, hinge = pos.frames, tree.is_hinge[:, None]
     s_axes = jnp.concatenate([jnp.where(hinge, fr.axes, 0.0),
                               jnp.where(hinge, jnp.cross(fr.anchors, fr.axes), fr.axes)], -1)  # (75, 6)
-    X = s_axes @ jnp.einsum("lij,lj->li", I_c[tree.dof_body], s_axes).T  # X[k, l] = s_kᵀ I^c_{b(l)} s_l
-    M = jnp.where(upper, X, jnp.where(upper.T, X.T, 0.0)) + jnp.diag(m.dof_armature.astype(dt)[C.PAPER_FROM_QPOS])
-    return mass, M
+    return s_axes, jnp.einsum("lij,lj->li", I_c[tree.dof_body], s_axes), mass
+
+
+def _armature(body: Body):
+    m = body.model
+    return m.dof_armature.astype(m.body_mass.dtype)[C.PAPER_FROM_QPOS]
+
+
+def _mass_matrix(body: Body, pos: kt.Positions):
+    """Body masses (24,) and M (75, 75) of Eq. 1 plus MuJoCo's armature, by its composite-rigid-
+    body form (module docstring): M_kl = s_k · Y_l where k's body is l's or an ancestor of it,
+    Y_k · s_l where l's is k's ancestor, 0 between branches — every entry at once from the two
+    (75, 6) factors, one elementwise pass that writes M and reads nothing else of its size (a
+    75 × 6 × 75 product and a transposed copy of it before: benchmarks/NOTES.md), and the two
+    triangles from the same products, so M is exactly symmetric (``linalg.spd_solve``'s
+    ``symmetric``)."""
+    s_axes, Y, mass = _crb_axes(body, pos)
+    _, _, direct, mirror = _crb_structure()
+    M = jnp.where(direct, _dot6(s_axes[:, None, :], Y[None, :, :]),
+                  jnp.where(mirror, _dot6(Y[:, None, :], s_axes[None, :, :]), 0.0))
+    return mass, M + jnp.diag(_armature(body)), s_axes, Y
+
+
+@physics
+def mass_matvec(body: Body, Qs: "Quantities", v):
+    """M v (Eq. 1) without reading M: by its two factors when ``Qs`` has them (``quantities``;
+    ``_mass_matrix``'s rule as two products with the static masks of the tree's pattern, each
+    (75, 75) × (75, 6)), else ``Qs.M @ v``.  v: (75,) → (75,)"""
+    if Qs.crb_s is None:
+        return Qs.M @ v
+    _, upper, _, _ = _crb_structure()
+    dt = Qs.crb_s.dtype
+    below = jnp.asarray(upper.T & ~upper, dt)  # l's body a strict ancestor of k's: Y_k · s_l
+    a = jnp.asarray(upper, dt) @ (Qs.crb_y * v[:, None])  # Σ_l upper[k, l] Y_l v_l  (75, 6)
+    c = below @ (Qs.crb_s * v[:, None])  # Σ_l below[k, l] s_l v_l  (75, 6)
+    return _dot6(Qs.crb_s, a) + _dot6(Qs.crb_y, c) + _armature(body) * v
 
 
 @physics

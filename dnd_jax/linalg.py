@@ -129,14 +129,16 @@ def _check(name, X, ndim):
         raise ValueError(f"{name}: expected {' or '.join(map(str, ndim))} dimensions, got shape {jnp.shape(X)}")
 
 
-def cholesky(A):
+def cholesky(A, symmetric: bool = False):
     """Lower Cholesky factor L of a symmetric positive definite A (n, n) (symmetrised first,
-    as ``jnp.linalg.cholesky``), zeros above the diagonal.  → (n, n)"""
+    as ``jnp.linalg.cholesky``; ``symmetric``: A is exactly symmetric, so that pass over it is
+    skipped — its lower triangle is what is factorised either way), zeros above the diagonal.
+    → (n, n)"""
     _check("A", A, (2,))
     A = jnp.asarray(A)
     if not _sequential():
-        return jnp.linalg.cholesky(A)
-    return _cholesky_seq(_sym(A))
+        return jax.lax.linalg.cholesky(A, symmetrize_input=not symmetric)
+    return _cholesky_seq(A if symmetric else _sym(A))
 
 
 def cho_solve(L, B):
@@ -212,17 +214,18 @@ LARGE_BATCH_ROUTE = "cholesky"
 CPU_BATCHED_TREE = True
 
 
-def _kernel_call(route: str, M, B):
+def _kernel_call(route: str, symmetric: bool, M, B):
     """One solve by ``route``: one of SOLVE_KERNELS' kernel routes, "tree", or "lapack" (the
-    Cholesky route, whose batches ``_kernel_primal`` hands to the tree)."""
+    Cholesky route, whose batches ``_kernel_primal`` hands to the tree); M symmetrised first
+    unless ``symmetric``."""
     from dnd_jax.linalg_pallas import solve, solve_blocked, solve_sweep
 
     if route == "tree":
         return tree_ldl.solve(M, B)  # reads M's lower block triangle: no symmetrising pass
     if route == "lapack":
-        return cho_solve(cholesky(M), B)
+        return cho_solve(cholesky(M, symmetric), B)
     fn = {"blocked": solve_blocked, "sweep": solve_sweep}.get(route.rpartition("_")[2], solve)
-    return fn(_sym(M), B, interpret=route.startswith("interpret"))
+    return fn(M if symmetric else _sym(M), B, interpret=route.startswith("interpret"))
 
 
 def _broadcast(axis_size, in_batched, *xs):
@@ -230,15 +233,15 @@ def _broadcast(axis_size, in_batched, *xs):
     return tuple(x if bt else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, bt in zip(xs, in_batched))
 
 
-@functools.lru_cache(maxsize=8)
-def _kernel_primal(route: str, tree_sparse: bool):
+@functools.lru_cache(maxsize=16)
+def _kernel_primal(route: str, tree_sparse: bool, symmetric: bool):
     """The route's solve, with a batching rule that picks the route by the batch's size: a
     Pallas route's batch over ``KERNEL_MAX_BATCH`` goes to ``LARGE_BATCH_ROUTE`` (the tree only
     where M has the body's sparsity, ``tree_sparse``), a "lapack" batch to the tree."""
 
     @jax.custom_batching.custom_vmap
     def primal(M, B):
-        return _kernel_call(route, M, B)
+        return _kernel_call(route, symmetric, M, B)
 
     @primal.def_vmap
     def _rule(axis_size, in_batched, M, B):
@@ -251,37 +254,39 @@ def _kernel_primal(route: str, tree_sparse: bool):
                                  f"got {LARGE_BATCH_ROUTE!r}")
             if LARGE_BATCH_ROUTE == "tree" and tree_sparse:
                 return jax.vmap(tree_ldl.solve)(M, B), True
-            return jax.vmap(lambda M, B: cho_solve(cholesky(M), B))(M, B), True
-        return jax.vmap(functools.partial(_kernel_call, route))(M, B), True
+            return jax.vmap(lambda M, B: cho_solve(cholesky(M, symmetric), B))(M, B), True
+        return jax.vmap(functools.partial(_kernel_call, route, symmetric))(M, B), True
 
     return primal
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _kernel_solve(route, tree_sparse, M, B):
-    return _kernel_primal(route, tree_sparse)(M, B)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
+def _kernel_solve(route, tree_sparse, symmetric, M, B):
+    return _kernel_primal(route, tree_sparse, symmetric)(M, B)
 
 
-def _kernel_solve_fwd(route, tree_sparse, M, B):
-    X = _kernel_solve(route, tree_sparse, M, B)
+def _kernel_solve_fwd(route, tree_sparse, symmetric, M, B):
+    X = _kernel_solve(route, tree_sparse, symmetric, M, B)
     return X, (M, X)
 
 
-def _kernel_solve_bwd(route, tree_sparse, res, X_bar):
+def _kernel_solve_bwd(route, tree_sparse, symmetric, res, X_bar):
     M, X = res
-    B_bar = _kernel_solve(route, tree_sparse, M, X_bar)  # M symmetric: M⁻ᵀ X̄ = M⁻¹ X̄
+    B_bar = _kernel_solve(route, tree_sparse, symmetric, M, X_bar)  # M symmetric: M⁻ᵀ X̄ = M⁻¹ X̄
     return -_sym(B_bar @ X.T), B_bar
 
 
 _kernel_solve.defvjp(_kernel_solve_fwd, _kernel_solve_bwd)
 
 
-def spd_solve(M, B, kernel: str = "auto", tree_sparse: bool = False):
+def spd_solve(M, B, kernel: str = "auto", tree_sparse: bool = False, symmetric: bool = False):
     """M⁻¹ B for a symmetric positive definite M (n, n) (symmetrised first, or its lower
     triangle read), B (n,) or (n, k), by the route ``resolve_solve_kernel`` picks (module
     docstring). ``tree_sparse``: M is the body's mass matrix (75, 75, paper order: the tree's
     sparsity, ``dnd_jax.tree_ldl``), so that batches may be solved by the tree — on the CPU with
     ``CPU_BATCHED_TREE``, on a GPU over ``KERNEL_MAX_BATCH`` with ``LARGE_BATCH_ROUTE = "tree"``.
+    ``symmetric``: M is exactly symmetric (``dynamics``' M is), so no route symmetrises it first
+    (a pass over M that reads it twice, once transposed; its result is M itself then).
     → B's shape"""
     _check("M", M, (2,))
     _check("B", B, (1, 2))
@@ -297,13 +302,13 @@ def spd_solve(M, B, kernel: str = "auto", tree_sparse: bool = False):
     route = resolve_solve_kernel(kernel, M.shape[0], B2.shape[1], dtype)
     if route == "xla":
         if not (kernel == "auto" and tree_sparse and CPU_BATCHED_TREE and _sequential()):
-            return cho_solve(cholesky(M), B)
+            return cho_solve(cholesky(M, symmetric), B)
         route = "lapack"  # one matrix: LAPACK; a batch: the tree
-    X = _kernel_solve(route, tree_sparse, M.astype(dtype), B2.astype(dtype))
+    X = _kernel_solve(route, tree_sparse, symmetric, M.astype(dtype), B2.astype(dtype))
     return X[:, 0] if B.ndim == 1 else X
 
 
-def solve_with_gram(M, b, C, kernel: str = "auto", tree_sparse: bool = False):
+def solve_with_gram(M, b, C, kernel: str = "auto", tree_sparse: bool = False, symmetric: bool = False):
     """For a symmetric positive definite M (n, n), b (n,), C (n, k): (M⁻¹ b, Cᵀ M⁻¹ C (k, k),
     X = M⁻¹ C (n, k)) from one ``spd_solve`` with 1 + k columns (Eq. 9's q̈ and the contact QP's
     A_q M⁻¹ A_qᵀ in one pass; X y is the QP's update M⁻¹ A_qᵀ y), differentiated by JAX
@@ -321,5 +326,5 @@ def solve_with_gram(M, b, C, kernel: str = "auto", tree_sparse: bool = False):
         raise ValueError(f"M, b, C: expected (n, n), (n,), (n, k), got {M.shape}, {b.shape}, {C.shape}")
     dtype = jnp.result_type(M, b, C)
     M, b, C = M.astype(dtype), b.astype(dtype), C.astype(dtype)
-    X = spd_solve(M, jnp.concatenate([b[:, None], C], axis=1), kernel, tree_sparse)
+    X = spd_solve(M, jnp.concatenate([b[:, None], C], axis=1), kernel, tree_sparse, symmetric)
     return X[:, 0], C.T @ X[:, 1:], X[:, 1:]

@@ -195,7 +195,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     implicit = cfg.pd == "implicit" and cfg.gain_scaling == "inertia" and cfg.mode == "dynamics"
     if implicit:  # Eq. 8 at the next state (forces.stable_pd): PD torque M e now, q̈ / s below
         e, s_pd = forces.stable_pd(x["kp"], x["kd"], q_target, q, qd, dt)
-        tau = Qs.M @ e + x["alpha"] + h_c
+        tau = dynamics.mass_matvec(body, Qs, e) + x["alpha"] + h_c
     else:
         tau = forces.pd_torque(x["kp"], x["kd"], x["alpha"], q_target, q, qd, h_c,
                                Qs.M if cfg.gain_scaling == "inertia" else None)
@@ -217,13 +217,14 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         if cfg.qp and contact.shares_mass_solve(cfg.qp_cfg):
             # One pass with M for Eq. 9 and the QP's A_q M⁻¹ A_qᵀ; its update M⁻¹ A_qᵀ y later.
             A_qT = contact.world_velocity_rows(Qs.jac_site, R_next)[..., :C.NQ].reshape(-1, C.NQ).T
-            qdd, gram_q, MinvA = linalg.solve_with_gram(Qs.M, rhs, A_qT, cfg.solve_kernel, tree_sparse=True)
+            qdd, gram_q, MinvA = linalg.solve_with_gram(Qs.M, rhs, A_qT, cfg.solve_kernel, tree_sparse=True,
+                                                         symmetric=True)
             mass_solve = (gram_q, lambda y: MinvA @ y)
         else:
-            qdd = linalg.spd_solve(Qs.M, rhs, cfg.solve_kernel, tree_sparse=True)
+            qdd = linalg.spd_solve(Qs.M, rhs, cfg.solve_kernel, tree_sparse=True, symmetric=True)
         if implicit:
             qdd = qdd / s_pd
-            tau = tau - Qs.M @ ((s_pd - 1.0) * qdd)  # the PD torque applied: M (e − (s − 1) q̈)
+            tau = tau - dynamics.mass_matvec(body, Qs, (s_pd - 1.0) * qdd)  # the PD torque applied: M (e − (s − 1) q̈)
         qd_new = qd + qdd * dt  # Eq. 11
     elif cfg.mode == "acc":
         qd_new = qd + x["qdd"] * dt

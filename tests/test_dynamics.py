@@ -156,7 +156,7 @@ def _run_batch(fn, samples, reference, dtype) -> dict:
     twice = lambda x: jnp.asarray(np.concatenate([x, x]), dtype)  # noqa: E731
     bodies = body.load_batch(np.concatenate([betas, betas]), dtype=dtype)
     out = jax.jit(jax.vmap(fn))(bodies, twice(q), twice(qd), jnp.asarray(gravity, dtype))
-    fields = out if isinstance(out, dict) else vars(out)
+    fields = out if isinstance(out, dict) else {k: v for k, v in vars(out).items() if v is not None}
     dtypes = {k: v.dtype for k, v in fields.items()}
     arrays = {k: np.asarray(v, np.float64) for k, v in fields.items()}
     result = {k: v[:N_SAMPLES] for k, v in arrays.items()}
@@ -420,16 +420,37 @@ def test_eq14_root_linear_jacobian(tree64, reference, samples):
 
 
 def test_mass_matrix_symmetric_positive_definite(tree64, reference):
-    """Away from the root's gimbal lock (every sample but ``LOCK_SAMPLE``)."""
+    """Exactly symmetric (each entry of the lower triangle from the same products as its mirror:
+    ``linalg.spd_solve(symmetric=True)`` factorises it unsymmetrised); positive definite away from
+    the root's gimbal lock (every sample but ``LOCK_SAMPLE``)."""
     for k in range(N_SAMPLES):
         m = tree64["M"][k]
-        np.testing.assert_allclose(m, m.T, rtol=0, atol=1e-12 * np.abs(m).max(), err_msg=f"sample {k}")
+        np.testing.assert_array_equal(m, m.T, err_msg=f"sample {k}")
         # The translation block is the total mass times E (every body moves 1:1 with the slides).
         np.testing.assert_allclose(m[TRANS, TRANS], reference[k]["mass"].sum() * np.eye(3), atol=1e-9)
         if k == LOCK_SAMPLE:
             continue
         np.linalg.cholesky(m)  # raises LinAlgError unless positive definite
         assert np.linalg.eigvalsh(m).min() > 0, f"sample {k}"
+
+
+def test_float32_mass_matrix_is_exactly_symmetric(public32):
+    """float32 too: symmetry is by construction, not by the rounding being small."""
+    for k, m in enumerate(public32["M"]):
+        np.testing.assert_array_equal(m, m.T, err_msg=f"sample {k}")
+
+
+def test_mass_matvec_matches_mujoco_c(samples, reference):
+    """``mass_matvec`` (M v from M's two (75, 6) factors, never M) = MuJoCo C's ``mj_fullM`` times
+    v, 20 random states and shapes, float64 to 1e-10 of the product's scale."""
+    betas, q, qd = samples
+    v = np.random.default_rng(5).normal(size=q.shape)
+    bodies = body.load_batch(betas, dtype=jnp.float64)
+    matvec = jax.jit(jax.vmap(lambda b, q, qd, v: dynamics.mass_matvec(b, dynamics.quantities(b, q, qd), v)))
+    got = np.asarray(matvec(bodies, *(jnp.asarray(x) for x in (q, qd, v))))
+    for k in range(N_SAMPLES):
+        want = reference[k]["M"] @ v[k]
+        np.testing.assert_allclose(got[k], want, rtol=0, atol=1e-10 * np.abs(want).max(), err_msg=f"sample {k}")
 
 
 def test_mass_matrix_at_gimbal_lock(tree64, reference, samples):

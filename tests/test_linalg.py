@@ -238,6 +238,44 @@ def test_solve_with_gram(systems):
         linalg.solve_with_gram(A[0], b[0][:-1], B[0])
 
 
+@pytest.mark.parametrize("kernel", ["xla", "interpret_sweep", "tree"])
+def test_symmetric_m_skips_the_symmetrising_pass(mass_systems, kernel):
+    """``symmetric=True`` (M exactly symmetric, as ``dynamics`` forms it) solves as symmetrising
+    first does — values and gradients, one system and batched — with one transpose of M fewer in
+    its program (the tree reads M's lower block triangle either way: no transpose in both)."""
+    M, B, X = mass_systems
+    M = 0.5 * (M + np.swapaxes(M, -1, -2))  # exactly symmetric (a + b = b + a)
+    w = np.random.default_rng(3).normal(size=B.shape[1:])
+    for batched in (False, True):
+        solve = {sym: (lambda s: lambda M, B: linalg.spd_solve(M, B, kernel=kernel, tree_sparse=True, symmetric=s))(sym)
+                 for sym in (False, True)}
+        f = {sym: jax.vmap(fn) if batched else fn for sym, fn in solve.items()}
+        args = (M, B) if batched else (M[0], B[0])
+        got, want = (np.asarray(jax.jit(f[sym])(*args)) for sym in (True, False))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+        grads = [jax.grad(lambda M, B, s=sym: jnp.sum(w * f[s](M, B)), argnums=(0, 1))(*args) for sym in (True, False)]
+        for g, gw in zip(*grads):
+            np.testing.assert_allclose(g, gw, rtol=0, atol=1e-10 * max(1.0, float(np.abs(gw).max())))
+        n_t = {sym: str(jax.make_jaxpr(f[sym])(*args)).count("transpose[") for sym in (False, True)}
+        assert n_t[True] == n_t[False] - (kernel != "tree"), n_t
+
+
+def test_symmetric_m_reaches_cusolver_unsymmetrised(monkeypatch):
+    """Lowered for CUDA (cross-lowered: the GPU route forced), a batch of solves over
+    ``KERNEL_MAX_BATCH`` hands cuSOLVER's potrf M itself when ``symmetric``: the program's
+    transposes drop by the symmetrising pass's one, and the factorisation is still cuSOLVER's."""
+    monkeypatch.setattr(linalg, "_sequential", lambda: False)
+    n_batch = (linalg.KERNEL_MAX_BATCH or 256) + 1
+    M = jnp.broadcast_to(jnp.eye(C.NQ, dtype=jnp.float32), (n_batch, C.NQ, C.NQ))
+    B = jnp.ones((n_batch, C.NQ, K_RHS), jnp.float32)
+    text = {}
+    for sym in (False, True):
+        fn = jax.vmap(lambda M, B, s=sym: linalg.spd_solve(M, B, kernel="xla", tree_sparse=True, symmetric=s))
+        text[sym] = jax.jit(fn).trace(M, B).lower(lowering_platforms=("cuda",)).as_text()
+    assert all("cusolver_potrf" in t for t in text.values())
+    assert text[True].count("stablehlo.transpose") == text[False].count("stablehlo.transpose") - 1
+
+
 def test_spd_solve_bad_arguments_raise():
     with pytest.raises(ValueError, match="kernel: expected one of"):
         linalg.spd_solve(jnp.eye(3), jnp.ones(3), kernel="cusolver")
