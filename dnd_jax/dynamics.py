@@ -315,19 +315,41 @@ def _mass_matrix(body: Body, pos: kt.Positions):
     return mass, M + jnp.diag(_armature(body)), s_axes, Y
 
 
+@functools.lru_cache(maxsize=None)
+def _matvec_structure():
+    """Static parts of ``mass_matvec``: the (48, 24) stack of ``desc`` (d ∈ subtree(b)) over the
+    strict-ancestor matrix (a an ancestor of b, not b), and each dof's body."""
+    tree = kt.structure()
+    anc = kt.ancestors(tree.parent)  # anc[b, a]: a is b or an ancestor of b
+    dof_body = np.asarray(tree.dof_body)
+    if not np.array_equal(dof_body, np.concatenate([[0, 0, 0], np.repeat(np.arange(anc.shape[0]), 3)])):
+        raise RuntimeError("kinematic tree: expected the root's slides, then three hinges per body, in body order")
+    return np.concatenate([anc.T, anc & ~np.eye(anc.shape[0], dtype=bool)]), dof_body
+
+
 @physics
 def mass_matvec(body: Body, Qs: "Quantities", v):
-    """M v (Eq. 1) without reading M: by its two factors when ``Qs`` has them (``quantities``;
-    ``_mass_matrix``'s rule as two products with the static masks of the tree's pattern, each
-    (75, 75) × (75, 6)), else ``Qs.M @ v``.  v: (75,) → (75,)"""
+    """M v (Eq. 1) without M: from its two factors when ``Qs`` has them (``quantities``), else
+    ``Qs.M @ v``.  v: (75,) → (75,)
+
+    By ``_mass_matrix``'s rule, (M v)_k = s_k · Σ_{b(l) ∈ subtree(b(k))} Y_l v_l + Y_k · Σ_{b(l) a
+    strict ancestor of b(k)} s_l v_l (+ armature): per-body sums of Y v and s v (every body has
+    three dofs, the root six), the subtree and strict-ancestor sums of those in one (48, 24) ×
+    (24, 12) product, each dof's body's row back — ≈ 10 k multiply-adds, and nothing of M's size
+    read (M v read all of M: 369 MB per step at 16 384 windows)."""
     if Qs.crb_s is None:
         return Qs.M @ v
-    _, upper, _, _ = _crb_structure()
-    dt = Qs.crb_s.dtype
-    below = jnp.asarray(upper.T & ~upper, dt)  # l's body a strict ancestor of k's: Y_k · s_l
-    a = jnp.asarray(upper, dt) @ (Qs.crb_y * v[:, None])  # Σ_l upper[k, l] Y_l v_l  (75, 6)
-    c = below @ (Qs.crb_s * v[:, None])  # Σ_l below[k, l] s_l v_l  (75, 6)
-    return _dot6(Qs.crb_s, a) + _dot6(Qs.crb_y, c) + _armature(body) * v
+    stack, dof_body = _matvec_structure()
+    s, Y = Qs.crb_s, Qs.crb_y
+    nb = stack.shape[1]
+
+    def per_body(x):  # (75, 6) → (24, 6): the dofs' rows summed over each body (the root's six)
+        nodes = x.reshape(nb + 1, 3, -1).sum(1)  # the slides, then each body's three hinges
+        return jnp.concatenate([nodes[:1] + nodes[1:2], nodes[2:]])
+
+    R = jnp.asarray(stack, s.dtype) @ jnp.concatenate([per_body(Y * v[:, None]), per_body(s * v[:, None])], -1)
+    below, above = R[:nb, :6][dof_body], R[nb:, 6:][dof_body]  # (75, 6) each
+    return _dot6(s, below) + _dot6(Y, above) + _armature(body) * v
 
 
 @physics

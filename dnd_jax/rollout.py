@@ -218,7 +218,7 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
             # One pass with M for Eq. 9 and the QP's A_q M⁻¹ A_qᵀ; its update M⁻¹ A_qᵀ y later.
             A_qT = contact.world_velocity_rows(Qs.jac_site, R_next)[..., :C.NQ].reshape(-1, C.NQ).T
             qdd, gram_q, MinvA = linalg.solve_with_gram(Qs.M, rhs, A_qT, cfg.solve_kernel, tree_sparse=True,
-                                                         symmetric=True)
+                                                         symmetric=True)  # dynamics' M: exactly symmetric
             mass_solve = (gram_q, lambda y: MinvA @ y)
         else:
             qdd = linalg.spd_solve(Qs.M, rhs, cfg.solve_kernel, tree_sparse=True, symmetric=True)

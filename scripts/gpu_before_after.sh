@@ -8,10 +8,10 @@ source scripts/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 T0=$(date +%s)
 left() { echo $(( ${TOTAL_S:-580} - ($(date +%s) - T0) )); }
-AB="--config small --no-model --batch-sizes 1,16384 --no-grad --no-variants --no-breakdown --repeats 10 --budget-s 2 --peers mujoco_c"
-( cd "${BEFORE:-old}" && PYTHONPATH=/tmp/site:$PWD timeout 140 python3 -m experiments.benchmark $AB --out "$OUT/gpu-before.json" 2>&1 | tail -22 )
+AB="--config small --no-model --batch-sizes 1,16384 --no-grad --no-variants --no-breakdown --repeats 10 --budget-s 2 --peers=${PEERS:-}"
+( cd "${BEFORE:-old}" && PYTHONPATH=/tmp/site:$PWD timeout ${T_AB:-140} python3 -m experiments.benchmark $AB --out "$OUT/gpu-before.json" 2>&1 | tail -22 )
 echo "[$(( $(date +%s) - T0 )) s] before done"
-timeout 150 python3 -m experiments.benchmark $AB --profile --out "$OUT/gpu-after.json" 2>&1 | tail -30
+timeout $(( ${T_AB:-140} + 10 )) python3 -m experiments.benchmark $AB --profile --out "$OUT/gpu-after.json" 2>&1 | tail -30
 echo "[$(( $(date +%s) - T0 )) s] after done"
 [ -n "$EXTRA" ] && timeout 60 bash -c "$EXTRA" 2>&1 | tail -3
 timeout $(( $(left) - 5 )) python3 -m experiments.benchmark --config small --no-model --batch-sizes 1 --grad-batch-sizes 1,256 --no-variants --no-breakdown --peers "" --repeats 10 --budget-s 2 --out "$OUT/gpu-after-grad.json" 2>&1 | tail -25
