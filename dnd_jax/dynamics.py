@@ -335,8 +335,9 @@ def mass_matvec(body: Body, Qs: "Quantities", v):
     By ``_mass_matrix``'s rule, (M v)_k = s_k · Σ_{b(l) ∈ subtree(b(k))} Y_l v_l + Y_k · Σ_{b(l) a
     strict ancestor of b(k)} s_l v_l (+ armature): per-body sums of Y v and s v (every body has
     three dofs, the root six), the subtree and strict-ancestor sums of those in one (48, 24) ×
-    (24, 12) product, each dof's body's row back — ≈ 10 k multiply-adds, and nothing of M's size
+    (24, 12) product, each dof's body's row back — ≈ 16 k multiply-adds, and nothing of M's size
     read (M v read all of M: 369 MB per step at 16 384 windows)."""
+    check_state("v", v)
     if Qs.crb_s is None:
         return Qs.M @ v
     stack, dof_body = _matvec_structure()
