@@ -254,14 +254,14 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
 @functools.lru_cache(maxsize=None)
 def _crb_structure():
     """Static index sets of the composite-rigid-body form (module docstring), from the fixed tree:
-    ``desc`` (24, 24) d ∈ subtree(b) as ``desc[b, d]``; ``upper`` (75, 75) k's body is l's or an
-    ancestor of it; ``direct`` (75, 75) the entries formed as s_k · Y_l (``upper`` but for the
-    strict lower triangle of each body's own block), the others of the tree's pattern as Y_k · s_l
+    ``desc`` (24, 24) d ∈ subtree(b) as ``desc[b, d]``; ``direct`` (75, 75) the entries formed as
+    s_k · Y_l — where k's body is l's or an ancestor of it (``upper``), but for the strict lower
+    triangle of each body's own block — and the others of the tree's pattern as Y_k · s_l
     (``mirror``): the same products as their transposed entry's, so M is exactly symmetric."""
     tree = kt.structure()
     upper = tree.carries[tree.dof_body, :].T
     direct = upper & ~(upper.T & np.tri(C.NQ, k=-1, dtype=bool))
-    return kt.ancestors(tree.parent).T, upper, direct, upper.T & ~direct
+    return kt.ancestors(tree.parent).T, direct, upper.T & ~direct
 
 
 def _dot6(a, b):
@@ -309,7 +309,7 @@ def _mass_matrix(body: Body, pos: kt.Positions):
     triangles from the same products, so M is exactly symmetric (``linalg.spd_solve``'s
     ``symmetric``)."""
     s_axes, Y, mass = _crb_axes(body, pos)
-    _, _, direct, mirror = _crb_structure()
+    _, direct, mirror = _crb_structure()
     M = jnp.where(direct, _dot6(s_axes[:, None, :], Y[None, :, :]),
                   jnp.where(mirror, _dot6(Y[:, None, :], s_axes[None, :, :]), 0.0))
     return mass, M + jnp.diag(_armature(body)), s_axes, Y
@@ -319,12 +319,11 @@ def _mass_matrix(body: Body, pos: kt.Positions):
 def _matvec_structure():
     """Static parts of ``mass_matvec``: the (48, 24) stack of ``desc`` (d ∈ subtree(b)) over the
     strict-ancestor matrix (a an ancestor of b, not b), and each dof's body."""
-    tree = kt.structure()
-    anc = kt.ancestors(tree.parent)  # anc[b, a]: a is b or an ancestor of b
-    dof_body = np.asarray(tree.dof_body)
-    if not np.array_equal(dof_body, np.concatenate([[0, 0, 0], np.repeat(np.arange(anc.shape[0]), 3)])):
+    desc = _crb_structure()[0]  # desc.T[b, a]: a is b or an ancestor of b
+    dof_body = np.asarray(kt.structure().dof_body)
+    if not np.array_equal(dof_body, np.concatenate([[0, 0, 0], np.repeat(np.arange(desc.shape[0]), 3)])):
         raise RuntimeError("kinematic tree: expected the root's slides, then three hinges per body, in body order")
-    return np.concatenate([anc.T, anc & ~np.eye(anc.shape[0], dtype=bool)]), dof_body
+    return np.concatenate([desc, desc.T & ~np.eye(desc.shape[0], dtype=bool)]), dof_body
 
 
 @physics
