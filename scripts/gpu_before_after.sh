@@ -13,6 +13,7 @@ AB="--config small --no-model --batch-sizes 1,16384 --no-grad --no-variants --no
 echo "[$(( $(date +%s) - T0 )) s] before done"
 timeout $(( ${T_AB:-140} + 10 )) python3 -m experiments.benchmark $AB --profile --out "$OUT/gpu-after.json" 2>&1 | tail -30
 echo "[$(( $(date +%s) - T0 )) s] after done"
-[ -n "$EXTRA" ] && timeout 60 bash -c "$EXTRA" 2>&1 | tail -3
+[ -n "$EXTRA" ] && timeout ${T_EXTRA:-60} bash -c "$EXTRA" 2>&1 | tail -${EXTRA_TAIL:-3}
+echo "[$(( $(date +%s) - T0 )) s] extra done"
 timeout $(( $(left) - 5 )) python3 -m experiments.benchmark --config small --no-model --batch-sizes 1 --grad-batch-sizes 1,256 --no-variants --no-breakdown --peers "" --repeats 10 --budget-s 2 --out "$OUT/gpu-after-grad.json" 2>&1 | tail -25
 echo "[$(( $(date +%s) - T0 )) s] fwd+bwd done"
