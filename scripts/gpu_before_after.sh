@@ -3,7 +3,9 @@
 # benchmark's batch-1 and batched rollout, before and after a change, on the same machine, then
 # the rollout's fwd+bwd rows at batch 1 and 256 of the current tree. BEFORE (default old/) holds
 # a plain copy of the earlier commit's tree: `git archive <commit> | tar -x -C old`. JSONs under
-# $OUT; TOTAL_S bounds the whole (the last command gets what is left).
+# $OUT; TOTAL_S bounds the whole (the last command gets what is left). EXTRA: an optional command
+# run after the A/B (e.g. infer's one-window benchmark), T_EXTRA seconds at most, the last
+# EXTRA_TAIL lines of its output kept.
 source scripts/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 T0=$(date +%s)
@@ -13,7 +15,9 @@ AB="--config small --no-model --batch-sizes 1,16384 --no-grad --no-variants --no
 echo "[$(( $(date +%s) - T0 )) s] before done"
 timeout $(( ${T_AB:-140} + 10 )) python3 -m experiments.benchmark $AB --profile --out "$OUT/gpu-after.json" 2>&1 | tail -30
 echo "[$(( $(date +%s) - T0 )) s] after done"
-[ -n "$EXTRA" ] && timeout ${T_EXTRA:-60} bash -c "$EXTRA" 2>&1 | tail -${EXTRA_TAIL:-3}
-echo "[$(( $(date +%s) - T0 )) s] extra done"
+if [ -n "$EXTRA" ]; then
+  timeout ${T_EXTRA:-60} bash -c "$EXTRA" 2>&1 | tail -${EXTRA_TAIL:-3}
+  echo "[$(( $(date +%s) - T0 )) s] extra done"
+fi
 timeout $(( $(left) - 5 )) python3 -m experiments.benchmark --config small --no-model --batch-sizes 1 --grad-batch-sizes 1,256 --no-variants --no-breakdown --peers "" --repeats 10 --budget-s 2 --out "$OUT/gpu-after-grad.json" 2>&1 | tail -25
 echo "[$(( $(date +%s) - T0 )) s] fwd+bwd done"
