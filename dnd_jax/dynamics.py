@@ -19,9 +19,13 @@ name             shape              meaning
 ``xmat``         (24, 3, 3)         body orientations
 ``inertia``      (24, 3, 3)         each body's inertia tensor about its COM, in q's frame
                                     (``R I_i Rᵀ``, supplement Eq. 15)
-``crb_s``        (75, 6)            each dof's spatial axis s_k = (ω, v_O) (below; ``quantities``
+``crb_s``        (75, 6)            each dof's spatial axis s_k = (ω, v_r) (below; ``quantities``
                                     only, None from ``quantities_mjx``)
 ``crb_y``        (75, 6)            Y_k = I^c_{b(k)} s_k: with s, M's factors (``mass_matvec``)
+``com_vel``      (24, 3)            each COM's velocity J q̇ (``quantities`` only, as below)
+``body_omega``   (24, 3)            each body's angular velocity J_r q̇
+``bias_force``   (24, 3)            the bias as per-body forces at the COMs and torques:
+``bias_torque``  (24, 3)            ``bias = Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b`` (``generalized_force``)
 ===============  =================  ==========================================================
 
 **Sources.** ``quantities`` and the functions below it: the fixed-tree kinematics and
@@ -31,10 +35,11 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
 * the mass matrix (supplement Eq. 1) ``M = Σ_b m_b J_bᵀ J_b + J_{r,b}ᵀ I_b J_{r,b} + diag(armature)``
   — the sum MuJoCo's composite-rigid-body pass (``mj_crb``) evaluates recursively, plus the
   armature it adds to the diagonal. We regroup it the same way, without the recursion: with
-  s_k = (ω, v_O) the spatial axis of dof k (its world axis a, and the velocity of the body-fixed
-  point at the origin: x × a for a hinge anchored at x, a for a slide), each body's spatial inertia about the origin
-  ``I_O = [[I + m [c]ₓᵀ[c]ₓ, m [c]ₓ], [−m [c]ₓ, m 1]]`` and the composite inertia of a subtree
-  ``I^c_b = Σ_{d ∈ subtree(b)} I_O,d`` (one product with the static descendant matrix),
+  s_k = (ω, v_r) the spatial axis of dof k (its world axis a, and the velocity of the body-fixed
+  point at the reference point r: (x − r) × a for a hinge anchored at x, a for a slide), each
+  body's spatial inertia about r ``I_r = [[I + m [c]ₓᵀ[c]ₓ, m [c]ₓ], [−m [c]ₓ, m 1]]`` (c the COM
+  relative to r) and the composite inertia of a subtree ``I^c_b = Σ_{d ∈ subtree(b)} I_r,d``
+  (one product with the static descendant matrix),
   ``M_kl = s_kᵀ I^c_{b(l)} s_l`` where k's body is l's or an ancestor of it, its transpose
   where l's is k's ancestor, and 0 between branches (Featherstone 2008, ch. 6: M has the tree's
   sparsity). With Y_k = I^c_{b(k)} s_k, every entry is a 6-term dot product of two rows of the
@@ -45,7 +50,22 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
 * the bias by Newton–Euler at each COM with q̈ = 0 (what ``mj_rne`` computes): with
   ``v = J q̇``, ``ω = J_r q̇`` and the velocity-product accelerations ``J̇ q̇``, ``J̇_r q̇`` (the
   forward-mode derivative of ``q ↦ J(q) q̇`` along q̇),
-  ``C = Σ_b J_bᵀ m_b (J̇_b q̇ − g) + J_{r,b}ᵀ (I_b J̇_{r,b} q̇ + ω_b × I_b ω_b)``.
+  ``C = Σ_b J_bᵀ m_b (J̇_b q̇ − g) + J_{r,b}ᵀ (I_b J̇_{r,b} q̇ + ω_b × I_b ω_b)``;
+* neither the velocities nor the bias read the Jacobians (Featherstone 2008, ch. 5: the same
+  sums, propagated over the tree): each body's spatial velocity about r is the sum of
+  ``s_k q̇_k`` over the dofs that move it, ``(ω_b, v_r,b)``, so ``v_b = v_r,b + ω_b × c_b``
+  (``_body_velocities``); and a generalized force of per-body forces f_b at the COMs and torques
+  n_b is ``(Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b)_k = s_k · Σ_{d ∈ subtree(b(k))} (n_d + c_d × f_d, f_d)``
+  (``generalized_force``) — per-body sums of (24, 6) against the static (24, 24) descendant
+  matrix, where J q̇ and Jᵀ f read the (24, 3, 75) Jacobians (≈ 15 % of a batched GPU step:
+  benchmarks/NOTES.md). The Jacobians are still fields, for callers that need them.
+
+Every spatial quantity here is taken about r = the root body's origin (``joints[0]``), not q's
+frame origin: any fixed point gives the same M, velocities and forces, but in the camera frame
+the body stands metres from the origin, and about the origin the moments (x × a, c × f) are
+metres × the quantity and cancel to the body's own size — in float32 that cancellation tripled
+the rollout's error over a window (max |Δq| 2.6e-5 → 8.3e-5 rad against float64, the benchmark's
+check; about r it is back to the Jacobians' level).
 
 ``quantities_mjx`` computes the same through MJX's own passes (``kinematics``, ``com_pos``,
 ``crb`` + ``full_m`` — dense, the MJCF says ``jacobian="dense"`` — ``com_vel`` + ``rne``, the 28
@@ -89,6 +109,10 @@ class Quantities:
     inertia: jax.Array   # (24, 3, 3)
     crb_s: jax.Array | None = None  # (75, 6) M's factors (``mass_matvec``), ``quantities`` only
     crb_y: jax.Array | None = None  # (75, 6)
+    com_vel: jax.Array | None = None      # (24, 3) J q̇
+    body_omega: jax.Array | None = None   # (24, 3) J_r q̇
+    bias_force: jax.Array | None = None   # (24, 3) bias = Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b
+    bias_torque: jax.Array | None = None  # (24, 3)
 
 
 ANG = slice(0, 3)  # MJX's 6D motion vectors (cdof, cvel): angular part first ...
@@ -238,17 +262,76 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
 
     def velocities(qq):  # (v, ω) of every COM at (qq, q̇), and the positions as aux
         pos = kt.positions(body, qq)
-        return (pos.jac_com @ qd, pos.jacr_com @ qd), pos
+        return _body_velocities(_spatial_axes(pos.frames), pos.com - pos.frames.pos[0], qd), pos
 
-    (_, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
+    (v, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
     mass, M, s_axes, Y = _mass_matrix(body, pos)
-    jac, jacr, inertia = pos.jac_com, pos.jacr_com, pos.inertia
+    inertia = pos.inertia
     force = mass[:, None] * (dv - g)  # Newton at each COM
     torque = matvec3(inertia, dw) + jnp.cross(w, matvec3(inertia, w))  # Euler
-    bias = jnp.einsum("bik,bi->k", jac, force) + jnp.einsum("bik,bi->k", jacr, torque)
-    return Quantities(M=M, bias=bias, com=pos.com, mass=mass, jac_com=jac, jacr_com=jacr,
+    bias = _generalized_force(s_axes, pos.com - pos.frames.pos[0], force, torque)
+    return Quantities(M=M, bias=bias, com=pos.com, mass=mass, jac_com=pos.jac_com, jacr_com=pos.jacr_com,
                       jac_site=pos.jac_site, site_pos=pos.site_pos, joints=pos.frames.pos,
-                      xmat=pos.frames.rot, inertia=inertia, crb_s=s_axes, crb_y=Y)
+                      xmat=pos.frames.rot, inertia=inertia, crb_s=s_axes, crb_y=Y, com_vel=v,
+                      body_omega=w, bias_force=force, bias_torque=torque)
+
+
+def _spatial_axes(fr: kt.Frames):
+    """Each dof's spatial axis s_k = (ω, v_r) about r = the root's origin (module docstring): a
+    hinge turns about its world axis a through its anchor x (v_r = (x − r) × a), a slide
+    translates along its axis.  → (75, 6)"""
+    hinge = kt.structure().is_hinge[:, None]
+    return jnp.concatenate([jnp.where(hinge, fr.axes, 0.0),
+                            jnp.where(hinge, jnp.cross(fr.anchors - fr.pos[0], fr.axes), fr.axes)], -1)
+
+
+def _per_body(x):
+    """The dofs' rows summed over each body (the root's slides and hinges both the root's).
+    (75, c) → (24, c)"""
+    _, dof_body = _matvec_structure()  # checks the layout this reshape assumes
+    nodes = x.reshape(C.N_JOINTS + 1, 3, -1).sum(1)  # the slides, then each body's three hinges
+    return jnp.concatenate([nodes[:1] + nodes[1:2], nodes[2:]])
+
+
+def _body_velocities(s_axes, com, qd):
+    """Each body's spatial velocity about r, Σ s_k q̇_k over the dofs that move it (the body and
+    its ancestors), as its COM's linear velocity and its angular velocity: = J q̇ and J_r q̇
+    without the Jacobians.  s_axes (75, 6) about r, com (24, 3) relative to r, qd (75,)
+    → (24, 3), (24, 3)"""
+    desc = _crb_structure()[0]  # desc.T[b, a]: a is b or an ancestor of b
+    V = jnp.asarray(desc.T, s_axes.dtype) @ _per_body(s_axes * qd[:, None])  # (24, 6)
+    w = V[:, :3]
+    return V[:, 3:] + jnp.cross(w, com), w
+
+
+def _generalized_force(s_axes, com, force, torque):
+    """``Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b`` for forces f_b at the COMs and torques n_b, without the
+    Jacobians (module docstring): each dof's axis against the subtree sum of the wrenches about
+    r.  s_axes (75, 6) about r, com (24, 3) relative to r, force, torque (24, 3, *c) → (75, *c)"""
+    desc, _, _ = _crb_structure()
+    _, dof_body = _matvec_structure()
+    tail = force.shape[2:]
+    f, n = force.reshape(force.shape[:2] + (-1,)), torque.reshape(torque.shape[:2] + (-1,))
+    wrench = jnp.concatenate([n + jnp.cross(com[:, :, None], f, axis=1), f], 1)  # (24, 6, c)
+    sub = jnp.einsum("bd,dic->bic", jnp.asarray(desc, s_axes.dtype), wrench)
+    return jnp.einsum("ki,kic->kc", s_axes, sub[dof_body]).reshape((-1,) + tail)
+
+
+@physics
+def generalized_force(Qs: "Quantities", force, torque=None):
+    """``Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b``: the generalized force of per-body forces f_b acting at
+    the COMs and torques n_b (Eq. 3–4's form), from the dofs' spatial axes when ``Qs`` has them
+    (``quantities``), else from its Jacobians.  force, torque (24, 3, *c) → (75, *c)"""
+    force = jnp.asarray(force)
+    if force.ndim < 2 or force.shape[:2] != (C.N_JOINTS, 3):
+        raise ValueError(f"force: expected shape (24, 3, ...), got {force.shape}")
+    torque = jnp.zeros_like(force) if torque is None else jnp.asarray(torque)
+    if torque.shape != force.shape:
+        raise ValueError(f"torque: expected the force's shape {force.shape}, got {torque.shape}")
+    if Qs.crb_s is None:
+        return (jnp.einsum("bkv,bk...->v...", Qs.jac_com, force)
+                + jnp.einsum("bkv,bk...->v...", Qs.jacr_com, torque))
+    return _generalized_force(Qs.crb_s, Qs.com - Qs.joints[0], force, torque)
 
 
 @functools.lru_cache(maxsize=None)
@@ -275,23 +358,19 @@ def _dot6(a, b):
 
 def _crb_axes(body: Body, pos: kt.Positions):
     """The composite-rigid-body form's two factors (module docstring): every dof's spatial axis
-    s_k = (ω, v_O) and Y_k = I^c_{b(k)} s_k, from the dofs' world axes and anchors, the COMs and
-    the world inertias; and the body masses.  → (75, 6), (75, 6), (24,)"""
+    s_k = (ω, v_r) and Y_k = I^c_{b(k)} s_k about r = the root's origin, from the dofs' world axes
+    and anchors, the COMs and the world inertias; and the body masses.  → (75, 6), (75, 6), (24,)"""
     m = body.model
     dt = m.body_mass.dtype
     mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
     desc = _crb_structure()[0]
     tree = kt.structure()
-    cx = skew(pos.com)  # (24, 3, 3) [c]ₓ
+    cx = skew(pos.com - pos.frames.pos[0])  # (24, 3, 3) [c]ₓ, c relative to r
     mc = mass[:, None, None] * cx
-    I_O = jnp.concatenate([jnp.concatenate([pos.inertia + matmul3(jnp.swapaxes(cx, -1, -2), mc), mc], -1),
+    I_r = jnp.concatenate([jnp.concatenate([pos.inertia + matmul3(jnp.swapaxes(cx, -1, -2), mc), mc], -1),
                            jnp.concatenate([-mc, mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
-    I_c = jnp.einsum("bd,dij->bij", jnp.asarray(desc, dt), I_O)  # (24, 6, 6) composite inertias
-    # s_k = (ω, v_O): a hinge turns about its axis a through its anchor x (v_O = x × a), a slide
-    # translates along its axis.
-    fr, hinge = pos.frames, tree.is_hinge[:, None]
-    s_axes = jnp.concatenate([jnp.where(hinge, fr.axes, 0.0),
-                              jnp.where(hinge, jnp.cross(fr.anchors, fr.axes), fr.axes)], -1)  # (75, 6)
+    I_c = jnp.einsum("bd,dij->bij", jnp.asarray(desc, dt), I_r)  # (24, 6, 6) composite inertias
+    s_axes = _spatial_axes(pos.frames)  # (75, 6)
     return s_axes, jnp.einsum("lij,lj->li", I_c[tree.dof_body], s_axes), mass
 
 
@@ -342,12 +421,7 @@ def mass_matvec(body: Body, Qs: "Quantities", v):
     stack, dof_body = _matvec_structure()
     s, Y = Qs.crb_s, Qs.crb_y
     nb = stack.shape[1]
-
-    def per_body(x):  # (75, 6) → (24, 6): the dofs' rows summed over each body (the root's six)
-        nodes = x.reshape(nb + 1, 3, -1).sum(1)  # the slides, then each body's three hinges
-        return jnp.concatenate([nodes[:1] + nodes[1:2], nodes[2:]])
-
-    R = jnp.asarray(stack, s.dtype) @ jnp.concatenate([per_body(Y * v[:, None]), per_body(s * v[:, None])], -1)
+    R = jnp.asarray(stack, s.dtype) @ jnp.concatenate([_per_body(Y * v[:, None]), _per_body(s * v[:, None])], -1)
     below, above = R[:nb, :6][dof_body], R[nb:, 6:][dof_body]  # (75, 6) each
     return _dot6(s, below) + _dot6(Y, above) + _armature(body) * v
 

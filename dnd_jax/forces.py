@@ -6,6 +6,11 @@ Each function is pure and acts on one state; the rollout calls them once per ste
 Sign conventions (DESIGN.md §4): the forward dynamics is
 ``M q̈ = τ + ĥ_grf − h_g − h_c + I``  (Eq. 9), so ``h_g`` is gravity's *bias* (the force that
 would hold the body up) and ``I`` is the fictitious force itself.
+
+Gravity's ``h_g = −Σ_i J_{v,i}ᵀ m_i g`` (Eq. 4) and the inertial force's per-body parts
+(``inertial_wrench``) reach the dofs through ``dynamics.generalized_force`` in the rollout,
+together with the bias, in one product (no COM Jacobian read); ``inertial_force`` is Eq. 3's
+Jacobian form of the same.
 """
 
 from __future__ import annotations
@@ -24,13 +29,6 @@ def normalize_gravity(g, magnitude: float = GRAVITY):
     n2 = jnp.sum(g * g)
     safe = jnp.where(n2 > 0, n2, 1.0)
     return jnp.where(n2 > 0, g * (magnitude / jnp.sqrt(safe)), jnp.zeros_like(g))
-
-
-def gravity_torque(jac_com, mass, g):
-    """Eq. 4: ``h_g = −Σ_i J_{v,i}ᵀ m_i g``.
-
-    jac_com (nb, 3, nv), mass (nb,), g (3,) — already normalised — → (nv,)."""
-    return -jnp.einsum("bkv,b,k->v", jac_com, mass, g)
 
 
 def inertial_force(jac_com, mass, com, com_vel, a_ine, omega, omega_dot=None,
@@ -59,22 +57,39 @@ def inertial_force(jac_com, mass, com, com_vel, a_ine, omega, omega_dot=None,
     ``I += Σ_i J_{ω,i}ᵀ N_i``. Without it a body at rest in the world precesses in the camera
     frame at a rate set by ω² I_i, which for light segments is many rad/s².
 
+    ``I = Σ_i J_{v,i}ᵀ F_i + J_{ω,i}ᵀ N_i`` with each body's fictitious force F_i and torque N_i
+    from ``inertial_wrench``.
+
     jac_com, jacr_com (nb, 3, nv), mass (nb,), com, com_vel, body_omega (nb, 3), inertia
     (nb, 3, 3), a_ine, omega, omega_dot (3,) → (nv,)."""
+    force, torque = inertial_wrench(mass, com, com_vel, a_ine, omega, omega_dot, inertia, body_omega)
+    out = jnp.einsum("bkv,bk->v", jac_com, force)
+    if torque is not None:
+        out = out + jnp.einsum("bkv,bk->v", jacr_com, torque)
+    return out
+
+
+def inertial_wrench(mass, com, com_vel, a_ine, omega, omega_dot=None, inertia=None, body_omega=None):
+    """Eq. 3 per body, before the Jacobians (``inertial_force``): the fictitious force on each
+    COM, ``F_i = −m_i (a + ω̇ × r_i + ω × (ω × r_i) + 2 ω × v_i)``, and, given ``inertia`` and
+    ``body_omega``, the torque ``N_i`` of the rotational part (else None).
+
+    mass (nb,), com, com_vel, body_omega (nb, 3), inertia (nb, 3, 3), a_ine, omega, omega_dot (3,)
+    → (nb, 3), (nb, 3) or None."""
     w = jnp.broadcast_to(omega, com.shape)
     acc = a_ine + jnp.cross(w, jnp.cross(w, com)) + 2.0 * jnp.cross(w, com_vel)
     if omega_dot is not None:
         acc = acc + jnp.cross(jnp.broadcast_to(omega_dot, com.shape), com)
-    out = -jnp.einsum("bkv,b,bk->v", jac_com, mass, acc)
-    if inertia is not None:
-        Iw = matvec3(inertia, omega)             # I ω
-        Iwb = matvec3(inertia, body_omega)       # I ω_b
-        torque = (jnp.cross(w, Iw) + jnp.cross(w, Iwb) + jnp.cross(body_omega, Iw)
-                  - matvec3(inertia, jnp.cross(body_omega, w)))
-        if omega_dot is not None:
-            torque = torque + matvec3(inertia, omega_dot)
-        out = out - jnp.einsum("bkv,bk->v", jacr_com, torque)
-    return out
+    force = -mass[:, None] * acc
+    if inertia is None:
+        return force, None
+    Iw = matvec3(inertia, omega)             # I ω
+    Iwb = matvec3(inertia, body_omega)       # I ω_b
+    torque = (jnp.cross(w, Iw) + jnp.cross(w, Iwb) + jnp.cross(body_omega, Iw)
+              - matvec3(inertia, jnp.cross(body_omega, w)))
+    if omega_dot is not None:
+        torque = torque + matvec3(inertia, omega_dot)
+    return force, -torque
 
 
 CONTACT_MODES = ("gumbel", "expectation", "hard")

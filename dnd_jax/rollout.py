@@ -6,7 +6,9 @@ One step (camera frame unless marked; DESIGN.md §4):
    MJX model): M, h_c, COM and contact Jacobians;
 2. forces: PD torque with the attentive target (Eq. 7–8; by default evaluated at the next state,
    ``forces.stable_pd``, so every gain the controller predicts is stable), gravity (Eq. 4),
-   inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6);
+   inertial force of the camera (Eq. 3), probabilistic contact torque (Eq. 5–6); h_c, gravity
+   and the inertial force as per-body forces and torques mapped to the dofs in one
+   ``dynamics.generalized_force`` (no product with the COM Jacobians);
 3. inertial forward dynamics ``q̈ = M⁻¹ (τ + ĥ_grf − h_g − h_c + I)`` (Eq. 9; ``linalg.spd_solve``:
    Cholesky, or on a GPU one Pallas kernel, ``dnd_jax.linalg_pallas``; the same pass also
    gives the contact QP's A_q M⁻¹ A_qᵀ and later its update M⁻¹ A_qᵀ y,
@@ -185,12 +187,23 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     dt = cfg.dt
     q, qd, R_cam = state.q, state.qd, state.R_cam
     Qs = dynamics.quantities(body, q, qd)
-    h_c = Qs.bias  # gravity off: Coriolis and centripetal terms
     g = forces.normalize_gravity(x["g"])
     b = forces.contact_weights(x["p"], cfg.contact_mode, key, cfg.temperature)
     lam = x["lam"]
     h_grf = forces.contact_torque(Qs.jac_site, b, lam)
-    h_g = forces.gravity_torque(Qs.jac_com, Qs.mass, g)
+    # h_c (the bias, gravity off), h_g (Eq. 4) and I (Eq. 3) are each Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b
+    # of per-body forces and torques: one ``generalized_force`` of the three side by side.
+    f_g = -Qs.mass[:, None] * g  # h_g = −Σ_b J_bᵀ m_b g
+    f_ine = n_ine = jnp.zeros_like(f_g)
+    if cfg.ifc:
+        f_ine, n_ine = forces.inertial_wrench(
+            Qs.mass, Qs.com, Qs.com_vel, x["a_ine"], x["omega_ine"],
+            x["omega_dot"] if cfg.euler_term else None,
+            *((Qs.inertia, Qs.body_omega) if cfg.inertial_rotation else ()))
+        n_ine = jnp.zeros_like(f_g) if n_ine is None else n_ine
+    wrench_f = jnp.stack([Qs.bias_force, f_g, f_ine], -1)                     # (24, 3, 3)
+    wrench_n = jnp.stack([Qs.bias_torque, jnp.zeros_like(f_g), n_ine], -1)
+    h_c, h_g, inertial = jnp.moveaxis(dynamics.generalized_force(Qs, wrench_f, wrench_n), -1, 0)
     q_target = forces.attentive_target(x["attn_row"], q_kin)
     implicit = cfg.pd == "implicit" and cfg.gain_scaling == "inertia" and cfg.mode == "dynamics"
     if implicit:  # Eq. 8 at the next state (forces.stable_pd): PD torque M e now, q̈ / s below
@@ -200,15 +213,6 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
         tau = forces.pd_torque(x["kp"], x["kd"], x["alpha"], q_target, q, qd, h_c,
                                Qs.M if cfg.gain_scaling == "inertia" else None)
     tau = tau.at[0:6].add(x["root_force"])
-    if cfg.ifc:
-        com_vel = jnp.einsum("bkv,v->bk", Qs.jac_com, qd)
-        rot = dict(jacr_com=Qs.jacr_com, inertia=Qs.inertia,
-                   body_omega=jnp.einsum("bkv,v->bk", Qs.jacr_com, qd)) if cfg.inertial_rotation else {}
-        inertial = forces.inertial_force(Qs.jac_com, Qs.mass, Qs.com, com_vel, x["a_ine"],
-                                         x["omega_ine"], x["omega_dot"] if cfg.euler_term else None,
-                                         **rot)
-    else:
-        inertial = jnp.zeros_like(tau)
     # Camera orientation from ω_ine (the pseudocode's rot_cam + w_ine·dt, exactly).
     R_next = matmul3(so3_exp(-x["omega_ine"] * dt), R_cam)
     mass_solve = None

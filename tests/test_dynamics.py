@@ -72,8 +72,9 @@ def samples():
     return betas, q, qd
 
 
-def _c_reference(betas, q, qd) -> dict:
-    """Every quantity from MuJoCo C for one sample, in the paper's layout."""
+def _c_reference(betas, q, qd, seed: int = 0) -> dict:
+    """Every quantity from MuJoCo C for one sample, in the paper's layout; with random per-body
+    forces at the COMs and torques (``seed``) and their generalized force by ``mj_applyFT``."""
     m = mujoco.MjModel.from_xml_string(body.write_mjcf(betas))
     dof, bid, sid = paper_dof_index(m), body_ids(m), site_ids(m)
     d = mujoco.MjData(m)
@@ -114,6 +115,17 @@ def _c_reference(betas, q, qd) -> dict:
                xmat=d.xmat[bid].reshape(-1, 3, 3).copy(), ximat=d.ximat[bid].reshape(-1, 3, 3).copy(),
                mass=m.body_mass[bid].copy(), principal_inertia=m.body_inertia[bid].copy(),
                armature=m.dof_armature[dof].copy())
+    # Each body's 6D velocity at its COM, world axes (rot, lin), from MuJoCo's own cvel pass.
+    vel = np.zeros((len(bid), 6))
+    for i, b in enumerate(bid):
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, int(b), vel[i], 0)
+    out.update(body_omega=vel[:, :3], com_vel=vel[:, 3:])
+    rng = np.random.default_rng(100 + seed)
+    force, torque = rng.normal(size=(2, len(bid), 3))
+    qfrc = np.zeros(m.nv)
+    for i, b in enumerate(bid):
+        mujoco.mj_applyFT(m, d, force[i], torque[i], d.xipos[b].copy(), int(b), qfrc)
+    out.update(applied_force=force, applied_torque=torque, qfrc_applied=qfrc[dof])
     # Supplement Eq. 15: I_c = R I Rᵀ, R = ximat (MuJoCo's principal-axis inertial frame).
     out["inertia"] = np.einsum("bij,bj,bkj->bik", out["ximat"], out["principal_inertia"], out["ximat"])
     return out
@@ -122,7 +134,7 @@ def _c_reference(betas, q, qd) -> dict:
 @pytest.fixture(scope="module")
 def reference(samples):
     """MuJoCo C's quantities, one dict per sample."""
-    return [_c_reference(*s) for s in zip(*samples)]
+    return [_c_reference(*s, seed=k) for k, s in enumerate(zip(*samples))]
 
 
 def _quantities(b, q, qd, gravity):
@@ -451,6 +463,58 @@ def test_mass_matvec_matches_mujoco_c(samples, reference):
     for k in range(N_SAMPLES):
         want = reference[k]["M"] @ v[k]
         np.testing.assert_allclose(got[k], want, rtol=0, atol=1e-10 * np.abs(want).max(), err_msg=f"sample {k}")
+
+
+def test_body_velocities_match_mujoco_c(tree64, reference):
+    """``quantities``' COM and angular velocities (the dofs' spatial axes summed over the tree, no
+    Jacobian) = MuJoCo C's ``mj_objectVelocity`` at each body's COM (its recursive ``cvel``),
+    float64 to 1e-10."""
+    for field in ("com_vel", "body_omega"):
+        _assert_f64(tree64[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
+
+
+def test_generalized_force_matches_mujoco_c(samples, reference):
+    """``generalized_force`` of random forces at the COMs and torques on the bodies = MuJoCo C's
+    ``mj_applyFT`` summed over the bodies, float64 to 1e-10 of its scale: from the spatial axes
+    (``quantities``), from the Jacobians (its fallback, the same state without the axes), and
+    column by column for stacked wrenches (24, 3, c)."""
+    betas, q, qd = samples
+    bodies = body.load_batch(betas, dtype=jnp.float64)
+    f, n = (jnp.asarray(_stack(reference, k)) for k in ("applied_force", "applied_torque"))
+
+    def both(b, q, qd, f, n):
+        Qs = dynamics.quantities(b, q, qd)
+        F, N = jnp.stack([f, 2.0 * f, 0.0 * f], -1), jnp.stack([n, -n, n], -1)
+        return dynamics.generalized_force(Qs, F, N), dynamics.generalized_force(Qs.replace(crb_s=None), f, n)
+    tree, via_jac = jax.jit(jax.vmap(both))(bodies, jnp.asarray(q), jnp.asarray(qd), f, n)
+    tree, via_jac = np.asarray(tree), np.asarray(via_jac)
+    for k in range(N_SAMPLES):
+        want = reference[k]["qfrc_applied"]
+        r = reference[k]
+        tol = 1e-10 * np.abs(want).max()
+        np.testing.assert_allclose(via_jac[k], want, rtol=0, atol=tol, err_msg=f"Jacobians, sample {k}")
+        np.testing.assert_allclose(tree[k, :, 0], want, rtol=0, atol=tol, err_msg=f"spatial axes, sample {k}")
+        # the other two columns, (2f, −n) and (0, n), from their own C calls
+        m = mujoco.MjModel.from_xml_string(body.write_mjcf(betas[k]))
+        d = mujoco.MjData(m)
+        set_state(m, d, q[k], qd[k])
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        dof, bid = paper_dof_index(m), body_ids(m)
+        for col, (sf, sn) in ((1, (2.0, -1.0)), (2, (0.0, 1.0))):
+            qfrc = np.zeros(m.nv)
+            for i, b in enumerate(bid):
+                mujoco.mj_applyFT(m, d, sf * r["applied_force"][i], sn * r["applied_torque"][i],
+                                  d.xipos[b].copy(), int(b), qfrc)
+            np.testing.assert_allclose(tree[k, :, col], qfrc[dof], rtol=0, atol=tol, err_msg=f"column {col}, sample {k}")
+
+
+def test_generalized_force_bad_input(template):
+    Qs = dynamics.quantities(template, jnp.zeros(C.NQ), jnp.zeros(C.NQ))
+    with pytest.raises(ValueError, match=r"force: expected shape \(24, 3, \.\.\.\), got \(23, 3\)"):
+        dynamics.generalized_force(Qs, jnp.zeros((23, 3)))
+    with pytest.raises(ValueError, match=r"torque: expected the force's shape \(24, 3\), got \(24, 3, 1\)"):
+        dynamics.generalized_force(Qs, jnp.zeros((24, 3)), jnp.zeros((24, 3, 1)))
 
 
 def test_mass_matrix_at_gimbal_lock(tree64, reference, samples):
