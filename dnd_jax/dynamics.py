@@ -63,9 +63,9 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
 Every spatial quantity here is taken about r = the root body's origin (``joints[0]``), not q's
 frame origin: any fixed point gives the same M, velocities and forces, but in the camera frame
 the body stands metres from the origin, and about the origin the moments (x × a, c × f) are
-metres × the quantity and cancel to the body's own size — in float32 that cancellation tripled
-the rollout's error over a window (max |Δq| 2.6e-5 → 8.3e-5 rad against float64, the benchmark's
-check; about r it is back to the Jacobians' level).
+metres × the quantity and cancel to the body's own size. In float32 the benchmark's check (the
+window's max |Δq| against float64) read 2.6e-5 rad with M about the origin, 8.3e-5 with the
+velocities and forces about it too, and reads 1.6e-6 with everything about r.
 
 ``quantities_mjx`` computes the same through MJX's own passes (``kinematics``, ``com_pos``,
 ``crb`` + ``full_m`` — dense, the MJCF says ``jacobian="dense"`` — ``com_vel`` + ``rne``, the 28
@@ -288,7 +288,7 @@ def _spatial_axes(fr: kt.Frames):
 def _per_body(x):
     """The dofs' rows summed over each body (the root's slides and hinges both the root's).
     (75, c) → (24, c)"""
-    _, dof_body = _matvec_structure()  # checks the layout this reshape assumes
+    _matvec_structure()  # raises unless the dofs are laid out as this reshape assumes
     nodes = x.reshape(C.N_JOINTS + 1, 3, -1).sum(1)  # the slides, then each body's three hinges
     return jnp.concatenate([nodes[:1] + nodes[1:2], nodes[2:]])
 
