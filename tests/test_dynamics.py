@@ -2,7 +2,8 @@
 MuJoCo C and the supplement's §A.
 
 References nobody here wrote: MuJoCo C (``mj_fullM``, ``qfrc_bias`` by ``mj_rne``, ``mj_jacSite``,
-``mj_jacBodyCom``, ``mj_jac``, ``xpos``, ``xipos``, ``ximat``, ``body_inertia``) on the model it
+``mj_jacBodyCom``, ``mj_jac``, ``mj_objectVelocity``, ``mj_applyFT``, ``xpos``, ``xipos``, ``ximat``,
+``body_inertia``) on the model it
 compiles from ``write_mjcf(betas)``, with the paper ↔ dof map read off that model by joint name
 (``mujoco_reference``); numpy's Cholesky and eigenvalues; the rotation formulas that
 test_rotations checks against scipy.
