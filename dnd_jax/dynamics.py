@@ -262,14 +262,14 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
 
     def velocities(qq):  # (v, ω) of every COM at (qq, q̇), and the positions as aux
         pos = kt.positions(body, qq)
-        return _body_velocities(_spatial_axes(pos.frames), pos.com - pos.frames.pos[0], qd), pos
+        return _body_velocities(_spatial_axes(pos.frames), _com_about_root(pos), qd), pos
 
     (v, w), (dv, dw), pos = jax.jvp(velocities, (q,), (qd,), has_aux=True)  # dv = J̇ q̇, dw = J̇_r q̇
     mass, M, s_axes, Y = _mass_matrix(body, pos)
     inertia = pos.inertia
     force = mass[:, None] * (dv - g)  # Newton at each COM
     torque = matvec3(inertia, dw) + jnp.cross(w, matvec3(inertia, w))  # Euler
-    bias = _generalized_force(s_axes, pos.com - pos.frames.pos[0], force, torque)
+    bias = _generalized_force(s_axes, _com_about_root(pos), force, torque)
     return Quantities(M=M, bias=bias, com=pos.com, mass=mass, jac_com=pos.jac_com, jacr_com=pos.jacr_com,
                       jac_site=pos.jac_site, site_pos=pos.site_pos, joints=pos.frames.pos,
                       xmat=pos.frames.rot, inertia=inertia, crb_s=s_axes, crb_y=Y, com_vel=v,
@@ -283,6 +283,11 @@ def _spatial_axes(fr: kt.Frames):
     hinge = kt.structure().is_hinge[:, None]
     return jnp.concatenate([jnp.where(hinge, fr.axes, 0.0),
                             jnp.where(hinge, jnp.cross(fr.anchors - fr.pos[0], fr.axes), fr.axes)], -1)
+
+
+def _com_about_root(pos: kt.Positions):
+    """The COMs relative to r = the root's origin (module docstring).  → (24, 3)"""
+    return pos.com - pos.frames.pos[0]
 
 
 def _per_body(x):
@@ -365,7 +370,7 @@ def _crb_axes(body: Body, pos: kt.Positions):
     mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
     desc = _crb_structure()[0]
     tree = kt.structure()
-    cx = skew(pos.com - pos.frames.pos[0])  # (24, 3, 3) [c]ₓ, c relative to r
+    cx = skew(_com_about_root(pos))  # (24, 3, 3) [c]ₓ, c relative to r
     mc = mass[:, None, None] * cx
     I_r = jnp.concatenate([jnp.concatenate([pos.inertia + matmul3(jnp.swapaxes(cx, -1, -2), mc), mc], -1),
                            jnp.concatenate([-mc, mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)

@@ -194,15 +194,15 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     # h_c (the bias, gravity off), h_g (Eq. 4) and I (Eq. 3) are each Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b
     # of per-body forces and torques: one ``generalized_force`` of the three side by side.
     f_g = -Qs.mass[:, None] * g  # h_g = −Σ_b J_bᵀ m_b g
-    f_ine = n_ine = jnp.zeros_like(f_g)
+    zero = jnp.zeros_like(f_g)
+    f_ine, n_ine = zero, None
     if cfg.ifc:
         f_ine, n_ine = forces.inertial_wrench(
             Qs.mass, Qs.com, Qs.com_vel, x["a_ine"], x["omega_ine"],
             x["omega_dot"] if cfg.euler_term else None,
             *((Qs.inertia, Qs.body_omega) if cfg.inertial_rotation else ()))
-        n_ine = jnp.zeros_like(f_g) if n_ine is None else n_ine
     wrench_f = jnp.stack([Qs.bias_force, f_g, f_ine], -1)                     # (24, 3, 3)
-    wrench_n = jnp.stack([Qs.bias_torque, jnp.zeros_like(f_g), n_ine], -1)
+    wrench_n = jnp.stack([Qs.bias_torque, zero, zero if n_ine is None else n_ine], -1)
     h_c, h_g, inertial = jnp.moveaxis(dynamics.generalized_force(Qs, wrench_f, wrench_n), -1, 0)
     q_target = forces.attentive_target(x["attn_row"], q_kin)
     implicit = cfg.pd == "implicit" and cfg.gain_scaling == "inertia" and cfg.mode == "dynamics"

@@ -43,6 +43,7 @@ PUBLIC_FIELDS = ("M", "bias", "bias_g", "jac_site", "joints")
 # Arbitrary world points "attached" to bodies for the batched Jacobian: MuJoCo body ids (0 is
 # the world, which no dof moves), and points anywhere, off the bodies too.
 N_POINTS = 8
+N_WRENCHES = 3  # columns of random per-body forces and torques for ``generalized_force``
 POINT_BODIES = np.array([0, 1, 2, 5, 9, 13, 19, 24])
 POINTS = np.random.default_rng(7).uniform(-1.0, 1.0, (N_POINTS, 3))
 
@@ -74,8 +75,9 @@ def samples():
 
 
 def _c_reference(betas, q, qd, seed: int = 0) -> dict:
-    """Every quantity from MuJoCo C for one sample, in the paper's layout; with random per-body
-    forces at the COMs and torques (``seed``) and their generalized force by ``mj_applyFT``."""
+    """Every quantity from MuJoCo C for one sample, in the paper's layout; with three random
+    columns of per-body forces at the COMs and torques (``seed``) and their generalized forces
+    by ``mj_applyFT``."""
     m = mujoco.MjModel.from_xml_string(body.write_mjcf(betas))
     dof, bid, sid = paper_dof_index(m), body_ids(m), site_ids(m)
     d = mujoco.MjData(m)
@@ -121,12 +123,12 @@ def _c_reference(betas, q, qd, seed: int = 0) -> dict:
     for i, b in enumerate(bid):
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, int(b), vel[i], 0)
     out.update(body_omega=vel[:, :3], com_vel=vel[:, 3:])
-    rng = np.random.default_rng(100 + seed)
-    force, torque = rng.normal(size=(2, len(bid), 3))
-    qfrc = np.zeros(m.nv)
-    for i, b in enumerate(bid):
-        mujoco.mj_applyFT(m, d, force[i], torque[i], d.xipos[b].copy(), int(b), qfrc)
-    out.update(applied_force=force, applied_torque=torque, qfrc_applied=qfrc[dof])
+    force, torque = np.random.default_rng(100 + seed).normal(size=(2, len(bid), 3, N_WRENCHES))
+    qfrc = np.zeros((N_WRENCHES, m.nv))
+    for c in range(N_WRENCHES):
+        for i, b in enumerate(bid):
+            mujoco.mj_applyFT(m, d, force[i, :, c], torque[i, :, c], d.xipos[b].copy(), int(b), qfrc[c])
+    out.update(applied_force=force, applied_torque=torque, qfrc_applied=qfrc[:, dof].T)  # (75, c)
     # Supplement Eq. 15: I_c = R I Rᵀ, R = ximat (MuJoCo's principal-axis inertial frame).
     out["inertia"] = np.einsum("bij,bj,bkj->bik", out["ximat"], out["principal_inertia"], out["ximat"])
     return out
@@ -477,37 +479,22 @@ def test_body_velocities_match_mujoco_c(tree64, reference):
 def test_generalized_force_matches_mujoco_c(samples, reference):
     """``generalized_force`` of random forces at the COMs and torques on the bodies = MuJoCo C's
     ``mj_applyFT`` summed over the bodies, float64 to 1e-10 of its scale: from the spatial axes
-    (``quantities``), from the Jacobians (its fallback, the same state without the axes), and
-    column by column for stacked wrenches (24, 3, c)."""
+    (``quantities``), stacked wrenches (24, 3, c) column by column, and from the Jacobians (its
+    fallback, the same state without the axes; the first column alone, (24, 3))."""
     betas, q, qd = samples
     bodies = body.load_batch(betas, dtype=jnp.float64)
     f, n = (jnp.asarray(_stack(reference, k)) for k in ("applied_force", "applied_torque"))
 
     def both(b, q, qd, f, n):
         Qs = dynamics.quantities(b, q, qd)
-        F, N = jnp.stack([f, 2.0 * f, 0.0 * f], -1), jnp.stack([n, -n, n], -1)
-        return dynamics.generalized_force(Qs, F, N), dynamics.generalized_force(Qs.replace(crb_s=None), f, n)
-    tree, via_jac = jax.jit(jax.vmap(both))(bodies, jnp.asarray(q), jnp.asarray(qd), f, n)
-    tree, via_jac = np.asarray(tree), np.asarray(via_jac)
+        return (dynamics.generalized_force(Qs, f, n),
+                dynamics.generalized_force(Qs.replace(crb_s=None), f[..., 0], n[..., 0]))
+    tree, via_jac = (np.asarray(x) for x in jax.jit(jax.vmap(both))(bodies, jnp.asarray(q), jnp.asarray(qd), f, n))
     for k in range(N_SAMPLES):
-        want = reference[k]["qfrc_applied"]
-        r = reference[k]
+        want = reference[k]["qfrc_applied"]  # (75, c)
         tol = 1e-10 * np.abs(want).max()
-        np.testing.assert_allclose(via_jac[k], want, rtol=0, atol=tol, err_msg=f"Jacobians, sample {k}")
-        np.testing.assert_allclose(tree[k, :, 0], want, rtol=0, atol=tol, err_msg=f"spatial axes, sample {k}")
-        # the other two columns, (2f, −n) and (0, n), from their own C calls
-        m = mujoco.MjModel.from_xml_string(body.write_mjcf(betas[k]))
-        d = mujoco.MjData(m)
-        set_state(m, d, q[k], qd[k])
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        dof, bid = paper_dof_index(m), body_ids(m)
-        for col, (sf, sn) in ((1, (2.0, -1.0)), (2, (0.0, 1.0))):
-            qfrc = np.zeros(m.nv)
-            for i, b in enumerate(bid):
-                mujoco.mj_applyFT(m, d, sf * r["applied_force"][i], sn * r["applied_torque"][i],
-                                  d.xipos[b].copy(), int(b), qfrc)
-            np.testing.assert_allclose(tree[k, :, col], qfrc[dof], rtol=0, atol=tol, err_msg=f"column {col}, sample {k}")
+        np.testing.assert_allclose(tree[k], want, rtol=0, atol=tol, err_msg=f"spatial axes, sample {k}")
+        np.testing.assert_allclose(via_jac[k], want[:, 0], rtol=0, atol=tol, err_msg=f"Jacobians, sample {k}")
 
 
 def test_generalized_force_bad_input(template):
