@@ -355,7 +355,7 @@ def test_dof_mask_rejects_child_before_parent():
 
 def test_point_jacobians_bad_input(template):
     m = template.model
-    d = mjx.com_pos(m, mjx.kinematics(m, mjx.make_data(m)))
+    d = mjx.make_data(m)  # the arguments are checked before d is read
     with pytest.raises(ValueError, match=r"points: expected shape \(2, 3\)"):
         dynamics.point_jacobians(m, d, np.zeros((3, 3)), [1, 2])
     with pytest.raises(ValueError, match=r"body_ids: expected ids in \[0, 25\)"):
@@ -498,7 +498,7 @@ def test_generalized_force_matches_mujoco_c(samples, reference):
 
 
 def test_generalized_force_bad_input(template):
-    Qs = dynamics.quantities(template, jnp.zeros(C.NQ), jnp.zeros(C.NQ))
+    Qs = jax.jit(lambda q, qd: dynamics.quantities(template, q, qd))(jnp.zeros(C.NQ), jnp.zeros(C.NQ))
     with pytest.raises(ValueError, match=r"force: expected shape \(24, 3, \.\.\.\), got \(23, 3\)"):
         dynamics.generalized_force(Qs, jnp.zeros((23, 3)))
     with pytest.raises(ValueError, match=r"torque: expected the force's shape \(24, 3\), got \(24, 3, 1\)"):

@@ -253,7 +253,7 @@ def test_symmetric_m_skips_the_symmetrising_pass(mass_systems, kernel):
         args = (M, B) if batched else (M[0], B[0])
         got, want = (np.asarray(jax.jit(f[sym])(*args)) for sym in (True, False))
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
-        grads = [jax.grad(lambda M, B, s=sym: jnp.sum(w * f[s](M, B)), argnums=(0, 1))(*args) for sym in (True, False)]
+        grads = [jax.jit(jax.grad(lambda M, B, s=sym: jnp.sum(w * f[s](M, B)), argnums=(0, 1)))(*args) for sym in (True, False)]
         for g, gw in zip(*grads):
             np.testing.assert_allclose(g, gw, rtol=0, atol=1e-10 * max(1.0, float(np.abs(gw).max())))
         n_t = {sym: str(jax.make_jaxpr(f[sym])(*args)).count("transpose[") for sym in (False, True)}
