@@ -6,16 +6,23 @@
 # `git archive <commit> | tar -x -C old`. JSONs under
 # $OUT; TOTAL_S bounds the whole (the last command gets what is left). EXTRA: an optional command
 # run after the A/B (e.g. infer's one-window benchmark), T_EXTRA seconds at most, the last
-# EXTRA_TAIL lines of its output kept.
+# EXTRA_TAIL lines of its output kept. AFTER_FIRST=1 runs the current tree first; AFTER_FLAGS
+# replaces its --profile (AFTER_FLAGS= for none).
 source scripts/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 T0=$(date +%s)
 left() { echo $(( ${TOTAL_S:-580} - ($(date +%s) - T0) )); }
 AB="--config small --no-model --batch-sizes 1,16384 --no-grad --no-variants --no-breakdown --repeats 10 --budget-s 2 --peers=${PEERS:-}"
-( cd "${BEFORE:-old}" && PYTHONPATH=/tmp/site:$PWD timeout ${T_AB:-150} python3 -m experiments.benchmark $AB --out "$OUT/gpu-before.json" 2>&1 | tail -22 )
-echo "[$(( $(date +%s) - T0 )) s] before done"
-timeout $(( ${T_AB:-150} + 10 )) python3 -m experiments.benchmark $AB --profile --out "$OUT/gpu-after.json" 2>&1 | tail -30
-echo "[$(( $(date +%s) - T0 )) s] after done"
+before() {
+  ( cd "${BEFORE:-old}" && PYTHONPATH=/tmp/site:$PWD timeout ${T_AB:-150} python3 -m experiments.benchmark $AB --out "$OUT/gpu-before.json" 2>&1 | tail -22 )
+  echo "[$(( $(date +%s) - T0 )) s] before done"
+}
+after() {
+  timeout $(( ${T_AB:-150} + 10 )) python3 -m experiments.benchmark $AB ${AFTER_FLAGS---profile} --out "$OUT/gpu-after.json" 2>&1 | tail -30
+  echo "[$(( $(date +%s) - T0 )) s] after done"
+}
+# AFTER_FIRST=1: the current tree first (a call cut short still has its figures)
+if [ -n "$AFTER_FIRST" ]; then after; before; else before; after; fi
 if [ -n "$EXTRA" ]; then
   timeout ${T_EXTRA:-60} bash -c "$EXTRA" 2>&1 | tail -${EXTRA_TAIL:-3}
   echo "[$(( $(date +%s) - T0 )) s] extra done"
