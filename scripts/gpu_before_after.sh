@@ -2,11 +2,10 @@
 # On the GPU machine (device README: a plain copy of the tree, carried wheels in .whl): the
 # benchmark's batch-1 and batched rollout, before and after a change, on the same machine, then
 # the rollout's fwd+bwd rows at batch 1 and 256 of the current tree (when over 60 s are left).
-# BEFORE (default old/) holds a plain copy of the earlier commit's tree:
-# `git archive <commit> | tar -x -C old`. JSONs under
-# $OUT; TOTAL_S bounds the whole (the last command gets what is left). EXTRA: an optional command
-# run after the A/B (e.g. infer's one-window benchmark), T_EXTRA seconds at most, the last
-# EXTRA_TAIL lines of its output kept. AFTER_FIRST=1 runs the current tree first; AFTER_FLAGS
+# BEFORE (default old/) holds a plain copy of the earlier commit's tree: `git archive <commit> |
+# tar -x -C old`. JSONs under $OUT; TOTAL_S bounds the whole (the last command gets what is
+# left). EXTRA: an optional command run after the A/B (e.g. infer's one-window benchmark),
+# T_EXTRA seconds at most, the last EXTRA_TAIL lines of its output kept. AFTER_FIRST=1 runs the current tree first; AFTER_FLAGS
 # replaces its --profile (AFTER_FLAGS= for none).
 source scripts/gpu_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
