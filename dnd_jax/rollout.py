@@ -25,6 +25,9 @@ chains windows this way). The last step uses the last attention row (there is no
 
 The scan runs ``RolloutConfig.unroll`` frames per compiled loop iteration (auto: 4 on a GPU,
 where each iteration of a loop is a trip to the host; 1 elsewhere): the same motion.
+Under differentiation, ``RolloutConfig.remat`` = "quantities" (auto on the CPU) recomputes
+step 1 in the backward pass (``jax.checkpoint``) instead of keeping its ≈ 250 intermediates
+per step for it: the same motion and gradient, less memory traffic.
 
 Modes (``RolloutConfig.mode``): ``"dynamics"`` (D&D), ``"acc"`` (AccNet: q̈ given) and ``"vel"``
 (VelNet: q̇ given) drive the same integrator (supplement §E).
@@ -44,6 +47,7 @@ from dnd_jax.precision import physics
 from dnd_jax.rotations import matmul3, matvec3, so3_exp
 
 MODES = ("dynamics", "acc", "vel")
+REMATS = ("auto", "quantities", "none")
 GPU_UNROLL = 4  # RolloutConfig.unroll's auto value on a GPU (H100, 2026-12-14: 4.17 ms/window vs 4.73 at 1; 16: slower, benchmarks/NOTES.md)
 
 
@@ -73,6 +77,12 @@ class RolloutConfig:
     # the Cholesky route; or "xla" (Cholesky), "pallas_sweep", "pallas" (Gauss–Jordan),
     # "pallas_blocked" (dnd_jax.linalg_pallas), "interpret", "interpret_blocked", "interpret_sweep"
     solve_kernel: str = struct.field(pytree_node=False, default="auto")
+    # under differentiation, what each step recomputes in the backward pass rather than keeps
+    # from the forward (jax.checkpoint; the same motion and gradient): "quantities" (step 1 of
+    # the module docstring), "none", or "auto" = "quantities" on the CPU (the training step
+    # 16.6 % faster on the 2-core CPU, 2026-12-22, benchmarks/NOTES.md), "none" elsewhere (not
+    # yet measured)
+    remat: str = struct.field(pytree_node=False, default="auto")
 
     @property
     def dt(self) -> float:
@@ -83,6 +93,13 @@ class RolloutConfig:
         if self.unroll:
             return self.unroll
         return GPU_UNROLL if jax.default_backend() == "gpu" else 1
+
+    def remat_resolved(self) -> str:
+        """``remat`` resolved for the backend being traced for ("auto" → "quantities" on the
+        CPU, else "none")."""
+        if self.remat != "auto":
+            return self.remat
+        return "quantities" if jax.default_backend() == "cpu" else "none"
 
 
 @struct.dataclass
@@ -186,7 +203,10 @@ def step(body: Body, cfg: RolloutConfig, state: RolloutState, x: dict, q_kin, ke
     Returns (new_state, per-frame record)."""
     dt = cfg.dt
     q, qd, R_cam = state.q, state.qd, state.R_cam
-    Qs = dynamics.quantities(body, q, qd)
+    quantities = dynamics.quantities
+    if cfg.remat_resolved() == "quantities":  # recomputed in the backward pass (module docstring)
+        quantities = jax.checkpoint(quantities, prevent_cse=False)
+    Qs = quantities(body, q, qd)
     g = forces.normalize_gravity(x["g"])
     b = forces.contact_weights(x["p"], cfg.contact_mode, key, cfg.temperature)
     lam = x["lam"]
@@ -280,6 +300,8 @@ def rollout(body: Body, inputs: RolloutInputs, init: RolloutState, cfg: RolloutC
         raise ValueError(f"cfg.contact_mode: expected one of {forces.CONTACT_MODES}, got {cfg.contact_mode!r}")
     if not isinstance(cfg.unroll, int) or isinstance(cfg.unroll, bool) or cfg.unroll < 0:
         raise ValueError(f"cfg.unroll: expected an int ≥ 0 (0 = auto), got {cfg.unroll!r}")
+    if cfg.remat not in REMATS:
+        raise ValueError(f"cfg.remat: expected one of {REMATS}, got {cfg.remat!r}")
     if cfg.solve_kernel not in linalg.SOLVE_KERNELS:
         raise ValueError(f"cfg.solve_kernel: expected one of {linalg.SOLVE_KERNELS}, got {cfg.solve_kernel!r}")
     if cfg.contact_mode == "gumbel" and key is None:

@@ -66,11 +66,19 @@ def test_json_has_every_figure(result):
     assert ts["windows_per_s"] == pytest.approx(2 / (ts["median_ms"] / 1e3))
     if jax.default_backend() == "cpu":  # the CPU's batch route (the tree) beside the other one
         assert "median_ms" in ts["batch_route_opt_in"]["cholesky_route"]
+    # RolloutConfig.remat's same-run A/B: this CPU's auto recomputes the quantities, so the
+    # flipped rows keep them — the fwd+bwd at batch 1 (the quick config times no larger batch
+    # for fwd+bwd) and the training step
+    flipped = "none" if ro["settings"]["remat"] == "quantities" else "quantities"
+    assert ro["fwd_bwd_remat_flipped"]["remat"] == flipped and ts["remat_flipped"]["remat"] == flipped
+    assert ro["fwd_bwd_remat_flipped"]["batch1"]["median_ms"] > 0 and ts["remat_flipped"]["median_ms"] > 0
+    assert ro["fwd_bwd_remat_flipped"]["batched"] == []
     floor = js["peers"]["mujoco_c_mj_step_floor"]
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
     assert "rollout, batch 1" in table and "peers" in table and "mj_step" in table
     assert "train step" in table and "per step of 2 windows" in table and "with the cholesky route" in table
+    assert f"fwd+bwd, remat {flipped}" in table and f"with remat {flipped}:" in table
     if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
         assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
         assert "with horn_kabsch" in table

@@ -461,6 +461,29 @@ def test_rollout_gradient_finite_and_matches_fd(body):
         assert abs(fd - an) <= 1e-3 * max(abs(fd), abs(an)) + 1e-6, f"{name}: FD {fd} vs grad {an}"
 
 
+def test_recomputed_quantities_change_no_gradient(body):
+    """``RolloutConfig.remat``: the dynamics quantities recomputed in the backward pass
+    ("quantities", this CPU's auto, the program the finite-difference test above checks) give
+    the gradient of the program that keeps them ("none"), to float64 rounding (T = 4)."""
+    inp, st = _walk_inputs(body, np.random.default_rng(9))
+    inp = jax.tree_util.tree_map(lambda a: a[:4, :4] if a.ndim == 2 and a.shape == (T_QP, T_QP) else a[:4], inp)
+    inp = inp.replace(attn=inp.attn / jnp.sum(inp.attn, -1, keepdims=True))
+    key = jax.random.PRNGKey(2)
+    assert CFG_QP.remat_resolved() == "quantities"  # this CPU's auto
+
+    def grad_of(remat):
+        cfg = CFG_QP.replace(remat=remat)
+        return jax.jit(jax.value_and_grad(
+            lambda i: jnp.sum(R.rollout(body, i, st, cfg, key=key)[1].joints_world ** 2)))(inp)
+
+    (l_re, g_re), (l_keep, g_keep) = grad_of("quantities"), grad_of("none")
+    assert float(l_re) == pytest.approx(float(l_keep), rel=1e-14)
+    for name in ("lam", "kp", "kd", "alpha", "q_kin", "omega_ine"):
+        a, b = np.asarray(getattr(g_re, name)), np.asarray(getattr(g_keep, name))
+        assert np.abs(b).max() > 0, name
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max(), err_msg=name)
+
+
 # --- bad input ----------------------------------------------------------------------------------
 
 
@@ -481,6 +504,8 @@ def test_bad_inputs_raise(body):
         R.rollout(body, inp, st, R.RolloutConfig(mode="teleport"))
     with pytest.raises(ValueError, match="cfg.unroll"):
         R.rollout(body, inp, st, R.RolloutConfig(unroll=-1))
+    with pytest.raises(ValueError, match="cfg.remat"):
+        R.rollout(body, inp, st, R.RolloutConfig(remat="everything"))
 
 
 def test_rollout_qps_match_qpsolvers(body):

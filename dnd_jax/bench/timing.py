@@ -36,7 +36,10 @@ Method
   batch's solve route flipped (the dense Cholesky or the block factorisation over the tree:
   ``linalg.CPU_BATCHED_TREE`` on the CPU, ``linalg.LARGE_BATCH_ROUTE`` over
   ``linalg.KERNEL_MAX_BATCH`` on a GPU), so each default is decided on one machine in one
-  process; a kernel that fails is recorded, not raised.
+  process; a kernel that fails is recorded, not raised. On every backend the fwd+bwd rows
+  (batch 1 and the largest batch) and the training step are timed again with
+  ``RolloutConfig.remat`` flipped (the dynamics quantities recomputed in the backward pass, or
+  kept), the A/B that decides its "auto".
 - **Memory**: XLA's own accounting of each executable (argument, output, temporary bytes) and,
   where the device reports it (GPUs), ``memory_stats()['peak_bytes_in_use']`` after each stage.
 """
@@ -430,16 +433,17 @@ def batched(fn, grad: bool):
 
 def _backend_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> tuple[dict, dict]:
     """What ``cfg``'s "auto" settings resolve to on this backend (Eq. 9's solve with M, the box
-    QP's forward solver, the scan's unroll), and the configs with each of them undone where it
-    differs from the plain one, and with all of them undone (same-run baselines for the
-    batch-1 figure)."""
+    QP's forward solver, the scan's unroll, what the backward recomputes), and the configs
+    with each of the first three undone where it differs from the plain one, and with all of
+    them undone (same-run baselines for the batch-1 figure)."""
     from dnd_jax import boxqp, contact, linalg
 
     k = 1 + 3 * C.N_CONTACTS if cfg.qp and contact.shares_mass_solve(cfg.qp_cfg) else 1
     solve = linalg.resolve_solve_kernel(cfg.solve_kernel, C.NQ, k, dtype)
     kernel = boxqp.resolve_kernel(cfg.qp_cfg.box_kernel, 3 * C.N_CONTACTS, dtype) if cfg.qp else "none"
     unroll = cfg.scan_unroll()
-    settings = {"solve_kernel": solve, "box_qp_kernel": kernel, "scan_unroll": unroll}
+    settings = {"solve_kernel": solve, "box_qp_kernel": kernel, "scan_unroll": unroll,
+                "remat": cfg.remat_resolved()}
     undo = {}
     if solve != "xla":
         undo["xla_solve"] = lambda c: c.replace(solve_kernel="xla")
@@ -538,6 +542,31 @@ def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], ro
     return {route + ("_fwd_bwd" if grad else ""): figs}
 
 
+def _remat_flipped(remat: str) -> str:
+    """The other of ``RolloutConfig.remat``'s two resolved values."""
+    return "none" if remat == "quantities" else "quantities"
+
+
+def _remat_toggle(cfg: R.RolloutConfig, one: tuple, args: Callable[[int], tuple], rows: list[dict],
+                  bcfg: BenchConfig) -> dict:
+    """The fwd+bwd figures again with ``cfg.remat`` flipped (the same run's A/B for its
+    "auto"): batch 1 on ``one`` and the largest batched row of ``rows`` that was timed.
+    → {"remat": the flipped value, "batch1": figures, "batched": [figures with frames/s]}
+    (an entry that fails carries its error)."""
+    other = _remat_flipped(cfg.remat_resolved())
+    flipped = cfg.replace(remat=other)
+    out = {"remat": other, "batch1": _measure_opt_in(rollout_grad_fn(flipped), one, bcfg), "batched": []}
+    big = [r["batch"] for r in rows if r.get("batch", 1) > 1 and "median_ms" in r]
+    if big:
+        fig, compiled = _measure_opt_in_compiled(batched(rollout_fn(flipped), True), args(big[-1]), bcfg)
+        if compiled is not None:
+            _add_rates(fig, big[-1], bcfg.T)
+        else:
+            fig["batch"] = big[-1]
+        out["batched"].append(fig)
+    return out
+
+
 @contextlib.contextmanager
 def _route_flipped(setting: tuple):
     """Within: ``_batched_route_setting``'s ``setting`` flipped in ``linalg`` (JAX's caches
@@ -621,6 +650,10 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd_bwd"], bcfg, grad=True)
             if toggle:
                 out.setdefault("batched_opt_in", {}).update(toggle)
+            if save is not None:
+                save(out)
+            out["fwd_bwd_remat_flipped"] = _remat_toggle(cfg, (body, inputs, init), args,
+                                                         out["batched"]["fwd_bwd"], bcfg)
         else:
             out["batch1"]["fwd_bwd"] = out["batched"]["fwd_bwd"] = {"skipped": "not requested (grad=False)"}
         cache.clear()
@@ -950,6 +983,13 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
             if compiled is not None:
                 _add_rates(alt, B, bcfg.T)
             out["batch_route_opt_in"] = {route: alt}
+        # and with the rollout's recomputation (``RolloutConfig.remat``) flipped
+        other = _remat_flipped(M.rollout_config(mcfg, True).remat_resolved())
+        flipped = mcfg.replace(rollout=mcfg.rollout.replace(remat=other))
+        alt, compiled = _measure_opt_in_compiled(train_lib.make_train_step(flipped, tc, opt), args, bcfg)
+        if compiled is not None:
+            _add_rates(alt, B, bcfg.T)
+        out["remat_flipped"] = {"remat": other, **alt}
     return out
 
 
@@ -1205,6 +1245,11 @@ def format_table(res: dict) -> str:
             lines.append(f"  {'fwd, with ' + name:32s} failed: {f['error']}")
             continue
         lines.append(f"  {'fwd, with ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
+    rf = ro.get("fwd_bwd_remat_flipped")
+    if rf:
+        f = rf["batch1"]
+        lines.append(f"  {'fwd+bwd, remat ' + rf['remat']:32s} " + (f"failed: {f['error']}" if "error" in f else
+                     f"{f['compile_s']:9.1f} {_fmt_ms(f)}"))
     if "settings" in ro:
         lines.append(f"  (settings: {ro['settings']})")
     for name, f in ro.get("step_parts", {}).items():
@@ -1222,6 +1267,9 @@ def format_table(res: dict) -> str:
                 continue
             lines.append(_batched_row(key, r))
     lines += _batched_opt_in_lines(ro)
+    for r in (rf or {}).get("batched", []):
+        lines.append(f"  {'fwd_bwd, remat ' + rf['remat']:18s} B = {r['batch']} failed: {r['error']}" if "error" in r
+                     else _batched_row(f"fwd_bwd, remat {rf['remat']}", r))
     lines += ["", f"{'peers (same window, CPU)':26s} {'check':>6s} {'max|Δq|':>9s} {'tol':>7s} "
               f"{'ms/window':>10s} {'ours ms':>8s} {'peer/ours':>9s}"]
     for name in PEER_NAMES:
@@ -1321,6 +1369,12 @@ def _format_model(res: dict) -> str:
                              + (f"failed: {f['error']}" if "error" in f else
                                 f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
                                 f"{f['windows_per_s']:.1f} windows/s"))
+            rf = ts.get("remat_flipped")
+            if rf:
+                lines.append(f"  {'':12s} with remat {rf['remat']}: "
+                             + (f"failed: {rf['error']}" if "error" in rf else
+                                f"{rf['median_ms']:9.3f} ms per step (compile {rf['compile_s']:.1f} s), "
+                                f"{rf['windows_per_s']:.1f} windows/s"))
         inf = model.get("infer", {})
         if "skipped" in inf:
             lines.append(f"  infer        {inf['skipped']}")
