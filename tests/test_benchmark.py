@@ -206,13 +206,15 @@ def test_a_failing_opt_in_kernel_is_recorded_not_raised():
 def test_backend_settings_name_their_same_run_baselines():
     """Each speed setting that differs from the plain program gets a batch-1 baseline config
     with that setting undone, and one with all of them undone (on this CPU: Cholesky and the
-    box QP's XLA path, and auto unroll is 1)."""
+    box QP's XLA path, auto unroll is 1, and the backward recomputes the quantities — timed
+    flipped in the fwd+bwd rows, not here)."""
     settings, variants = timing._backend_settings(timing.BenchConfig().rollout_config())
-    assert settings == {"solve_kernel": "xla", "box_qp_kernel": "xla", "scan_unroll": 1} and variants == {}
+    assert settings == {"solve_kernel": "xla", "box_qp_kernel": "xla", "scan_unroll": 1,
+                        "remat": "quantities"} and variants == {}
     cfg = timing.BenchConfig().rollout_config().replace(unroll=4, solve_kernel="pallas")
     cfg = cfg.replace(qp_cfg=cfg.qp_cfg.replace(box_kernel="pallas"))
-    settings, variants = timing._backend_settings(cfg)
-    assert settings == {"solve_kernel": "pallas", "box_qp_kernel": "pallas", "scan_unroll": 4}
+    settings, variants = timing._backend_settings(cfg.replace(remat="none"))
+    assert settings == {"solve_kernel": "pallas", "box_qp_kernel": "pallas", "scan_unroll": 4, "remat": "none"}
     assert set(variants) == {"xla_solve", "xla_qp", "unroll_1", "all_undone"}
     plain = variants["all_undone"]
     assert (plain.unroll, plain.solve_kernel, plain.qp_cfg.box_kernel) == (1, "xla", "xla")
