@@ -80,8 +80,8 @@ class RolloutConfig:
     # under differentiation, what each step recomputes in the backward pass rather than keeps
     # from the forward (jax.checkpoint; the same motion and gradient): "quantities" (step 1 of
     # the module docstring), "none", or "auto" = "quantities" on the CPU (the training step
-    # 16.6 % faster on the 2-core CPU, 2026-12-22, benchmarks/NOTES.md), "none" elsewhere (not
-    # yet measured)
+    # 13–17 % faster on the 2-core CPU in two same-run A/Bs, 2026-12-22, benchmarks/NOTES.md),
+    # "none" elsewhere (not yet measured)
     remat: str = struct.field(pytree_node=False, default="auto")
 
     @property
