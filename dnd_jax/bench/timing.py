@@ -479,6 +479,17 @@ def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig) -> tu
     return fig, compiled
 
 
+def _measure_opt_in_batch(fn: Callable, args: tuple, b: int, bcfg: BenchConfig) -> tuple[dict, Callable | None]:
+    """``_measure_opt_in_compiled`` for a call of ``b`` windows: its figures with the batch's
+    rates (``_add_rates``), or its error beside the batch."""
+    fig, compiled = _measure_opt_in_compiled(fn, args, bcfg)
+    if compiled is not None:
+        _add_rates(fig, b, bcfg.T)
+    else:
+        fig["batch"] = b
+    return fig, compiled
+
+
 def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
     """``_measure_opt_in_compiled``'s figures (or its error)."""
     return _measure_opt_in_compiled(fn, args, bcfg)[0]
@@ -531,13 +542,9 @@ def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], ro
     with _route_flipped(setting) as route:
         fn = batched(rollout_fn(cfg), grad)
         for b in big:
-            fig, compiled = _measure_opt_in_compiled(fn, args(b), bcfg)
-            if compiled is not None:
-                _add_rates(fig, b, bcfg.T)
-                if bcfg.profile and not grad and b == big[-1]:
-                    fig["profile"] = prof.profile_calls(lambda: _block(compiled(*args(b))))
-            else:
-                fig["batch"] = b
+            fig, compiled = _measure_opt_in_batch(fn, args(b), b, bcfg)
+            if compiled is not None and bcfg.profile and not grad and b == big[-1]:
+                fig["profile"] = prof.profile_calls(lambda: _block(compiled(*args(b))))
             figs.append(fig)
     return {route + ("_fwd_bwd" if grad else ""): figs}
 
@@ -558,12 +565,7 @@ def _remat_toggle(cfg: R.RolloutConfig, one: tuple, args: Callable[[int], tuple]
     out = {"remat": other, "batch1": _measure_opt_in(rollout_grad_fn(flipped), one, bcfg), "batched": []}
     big = [r["batch"] for r in rows if r.get("batch", 1) > 1 and "median_ms" in r]
     if big:
-        fig, compiled = _measure_opt_in_compiled(batched(rollout_fn(flipped), True), args(big[-1]), bcfg)
-        if compiled is not None:
-            _add_rates(fig, big[-1], bcfg.T)
-        else:
-            fig["batch"] = big[-1]
-        out["batched"].append(fig)
+        out["batched"].append(_measure_opt_in_batch(batched(rollout_fn(flipped), True), args(big[-1]), big[-1], bcfg)[0])
     return out
 
 
@@ -979,16 +981,12 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         setting = _batched_route_setting(M.rollout_config(mcfg, True), dtype)
         if setting is not None and B >= setting[3]:
             with _route_flipped(setting) as route:
-                alt, compiled = _measure_opt_in_compiled(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
-            if compiled is not None:
-                _add_rates(alt, B, bcfg.T)
+                alt, _ = _measure_opt_in_batch(train_lib.make_train_step(mcfg, tc, opt), args, B, bcfg)
             out["batch_route_opt_in"] = {route: alt}
         # and with the rollout's recomputation (``RolloutConfig.remat``) flipped
         other = _remat_flipped(M.rollout_config(mcfg, True).remat_resolved())
         flipped = mcfg.replace(rollout=mcfg.rollout.replace(remat=other))
-        alt, compiled = _measure_opt_in_compiled(train_lib.make_train_step(flipped, tc, opt), args, bcfg)
-        if compiled is not None:
-            _add_rates(alt, B, bcfg.T)
+        alt, _ = _measure_opt_in_batch(train_lib.make_train_step(flipped, tc, opt), args, B, bcfg)
         out["remat_flipped"] = {"remat": other, **alt}
     return out
 
