@@ -25,7 +25,7 @@ chains windows this way). The last step uses the last attention row (there is no
 
 The scan runs ``RolloutConfig.unroll`` frames per compiled loop iteration (auto: 4 on a GPU,
 where each iteration of a loop is a trip to the host; 1 elsewhere): the same motion.
-Under differentiation, ``RolloutConfig.remat`` = "quantities" (auto on the CPU) recomputes
+Under differentiation, ``RolloutConfig.remat`` = "quantities" (auto) recomputes
 step 1 in the backward pass (``jax.checkpoint``) instead of keeping its ≈ 250 intermediates
 per step for it: the same motion and gradient, less memory traffic.
 
@@ -79,9 +79,10 @@ class RolloutConfig:
     solve_kernel: str = struct.field(pytree_node=False, default="auto")
     # under differentiation, what each step recomputes in the backward pass rather than keeps
     # from the forward (jax.checkpoint; the same motion and gradient): "quantities" (step 1 of
-    # the module docstring), "none", or "auto" = "quantities" on the CPU (the training step
-    # 13–17 % faster on the 2-core CPU in two same-run A/Bs, 2026-12-22, benchmarks/NOTES.md),
-    # "none" elsewhere (not yet measured)
+    # the module docstring), "none", or "auto" = "quantities" on every backend measured: the
+    # training step 13–17 % faster on the 2-core CPU in two same-run A/Bs (2026-12-22), 6 %
+    # faster on an H100 in calls interleaved with "none"'s (21.26 → 19.95 ms; the rollout's
+    # fwd+bwd 3 % at batch 1, 8 % at 256 windows; 2026-12-23, benchmarks/NOTES.md)
     remat: str = struct.field(pytree_node=False, default="auto")
 
     @property
@@ -95,11 +96,8 @@ class RolloutConfig:
         return GPU_UNROLL if jax.default_backend() == "gpu" else 1
 
     def remat_resolved(self) -> str:
-        """``remat`` resolved for the backend being traced for ("auto" → "quantities" on the
-        CPU, else "none")."""
-        if self.remat != "auto":
-            return self.remat
-        return "quantities" if jax.default_backend() == "cpu" else "none"
+        """``remat`` resolved ("auto" → "quantities": faster on the CPU and the H100 measured)."""
+        return "quantities" if self.remat == "auto" else self.remat
 
 
 @struct.dataclass

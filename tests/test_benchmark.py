@@ -73,12 +73,18 @@ def test_json_has_every_figure(result):
     assert ro["fwd_bwd_remat_flipped"]["remat"] == flipped and ts["remat_flipped"]["remat"] == flipped
     assert ro["fwd_bwd_remat_flipped"]["batch1"]["median_ms"] > 0 and ts["remat_flipped"]["median_ms"] > 0
     assert ro["fwd_bwd_remat_flipped"]["batched"] == []
+    # each of those A/Bs also timed in alternation with the default's program
+    for ab in (ro["fwd_bwd_remat_flipped"]["batch1"]["interleaved"], ts["remat_flipped"]["interleaved"],
+               ts["batch_route_opt_in"]["cholesky_route"]["interleaved"] if jax.default_backend() == "cpu" else None):
+        if ab is not None:
+            assert ab["n"] >= 2 and ab["flipped_over_default"] == pytest.approx(ab["flipped_ms"] / ab["default_ms"])
     floor = js["peers"]["mujoco_c_mj_step_floor"]
     assert floor["steps"] == 4 and floor["per_window"]["median_ms"] > 0
     table = timing.format_table(res)
     assert "rollout, batch 1" in table and "peers" in table and "mj_step" in table
     assert "train step" in table and "per step of 2 windows" in table and "with the cholesky route" in table
     assert f"fwd+bwd, remat {flipped}" in table and f"with remat {flipped}:" in table
+    assert table.count("interleaved:") >= 2
     if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
         assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
         assert "with horn_kabsch" in table
@@ -188,6 +194,47 @@ def test_dispatch_time_is_the_hosts_share():
     assert timing.time_dispatch(lambda: np.asarray(f(x)), 5) > 0.5 * full
 
 
+class _DriftingClock:
+    """A fake ``time.perf_counter`` whose machine slows down as it works: a call of cost c
+    (work units) takes c × (1 + elapsed / 10) seconds — 2× slower after 10 s, as the 2-core dev
+    CPU drifted between one program's timing and the next (NOTES)."""
+
+    def __init__(self):
+        self.now = 0.0
+        self.log: list[str] = []
+
+    def perf_counter(self):
+        return self.now
+
+    def work(self, name: str, cost: float):
+        def call():
+            self.log.append(name)
+            self.now += cost * (1.0 + self.now / 10.0)
+        return call
+
+
+def test_interleaved_ab_cancels_a_drifting_machine(monkeypatch):
+    """Program B does twice A's work. Timed one after the other on a machine that slows down,
+    B's median is inflated by the drift (A/B ratio well off 2); timed in alternation (A B, B A,
+    …), both see the same slowdown, and the ratio of the medians is the work's ratio."""
+    clock = _DriftingClock()
+    monkeypatch.setattr(timing.time, "perf_counter", clock.perf_counter)
+    kw = dict(repeats=20, min_repeats=20, budget_s=1e9, warmup=1)
+    a, b = clock.work("a", 0.1), clock.work("b", 0.2)
+    seq = timing.time_calls(b, **kw).median_s / timing.time_calls(a, **kw).median_s
+    clock.now, clock.log = 0.0, []
+    t = timing.time_interleaved({"a": a, "b": b}, **kw)
+    assert clock.log[:6] == ["a", "b", "a", "b", "b", "a"]  # warm-up, then A B, B A, …
+    assert t["a"].n == t["b"].n == 20
+    assert abs(t["b"].median_s / t["a"].median_s - 2.0) < 0.02
+    assert abs(seq - 2.0) > 0.2  # the sequential A/B, from the same clock, is not
+    bcfg = timing.BenchConfig(repeats=20, min_repeats=20, warmup=1, budget_s=1e9)
+    clock.now = 0.0
+    ab = timing.interleaved_ab((lambda x: clock.work("a", 0.1)(), (1,)), (lambda x: clock.work("b", 0.05)(), (1,)), bcfg)
+    assert ab["n"] == 20 and abs(ab["flipped_over_default"] - 0.5) < 0.01
+    assert ab["flipped_ms"] == pytest.approx(ab["default_ms"] * ab["flipped_over_default"])
+
+
 def test_a_failing_opt_in_kernel_is_recorded_not_raised():
     """An opt-in kernel that fails to compile, or whose motion is not finite, gets an error entry
     (the run goes on); a working one gets the usual figures."""
@@ -200,7 +247,12 @@ def test_a_failing_opt_in_kernel_is_recorded_not_raised():
     assert "NotImplementedError" in timing._measure_opt_in(broken, x, bcfg)["error"]
     assert "not finite" in timing._measure_opt_in(lambda x: x / 0.0 * 0.0, x, bcfg)["error"]
     fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg)
-    assert "error" not in fig and fig["median_ms"] > 0
+    assert "error" not in fig and fig["median_ms"] > 0 and "interleaved" not in fig
+    # with the default's executable, the two are also timed in alternation
+    default = jax.jit(lambda x: 3.0 * x).lower(*x).compile()
+    fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, default)
+    ab = fig["interleaved"]
+    assert ab["n"] == 3 and ab["default_ms"] > 0 and ab["flipped_ms"] > 0
 
 
 def test_backend_settings_name_their_same_run_baselines():
@@ -317,6 +369,18 @@ def test_sections_can_be_left_out():
     json.dumps(res)
 
 
+def test_a_table_without_the_rollout_keeps_its_profiles():
+    """``--no-rollout --profile`` (the H100 run of 2026-12-23, committed under benchmarks/):
+    the table prints the model window's and ``infer``'s profiler summaries."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "gpu-nvidia-h100-80gb-hbm3-2026-12-23-infer-profile.json"
+    res = json.loads(path.read_text())
+    assert "skipped" in res["rollout"]
+    table = timing.format_table(res)
+    assert "profiles (per call" in table and "model window, batch 1" in table and "infer, one window" in table
+
+
 def test_batch1_variants_can_be_left_out(monkeypatch):
     """``--no-variants``: the batch-1 rollout is timed with the default program only — no config
     with a speed setting undone, no opt-in kernel — and the JSON and the table say so; without
@@ -332,7 +396,7 @@ def test_batch1_variants_can_be_left_out(monkeypatch):
     timed = []
     fig = {"compile_s": 0.0, "median_ms": 1.0, "p90_ms": 1.0, "host_ms": 0.0}
     monkeypatch.setattr(timing, "measure", lambda f, a, b: (timed.append(f) or dict(fig), None))
-    monkeypatch.setattr(timing, "_measure_opt_in", lambda f, a, b: timed.append(f) or dict(fig))
+    monkeypatch.setattr(timing, "_measure_opt_in", lambda f, a, b, default=None: timed.append(f) or dict(fig))
     monkeypatch.setattr(timing, "sweep", lambda *a, **k: [])
     monkeypatch.setattr(timing, "_batched_route_toggle", lambda *a, **k: {})
     mj = timing.template_mj_model()

@@ -463,13 +463,13 @@ def test_rollout_gradient_finite_and_matches_fd(body):
 
 def test_recomputed_quantities_change_no_gradient(body):
     """``RolloutConfig.remat``: the dynamics quantities recomputed in the backward pass
-    ("quantities", this CPU's auto, the program the finite-difference test above checks) give
+    ("quantities", the auto, the program the finite-difference test above checks) give
     the gradient of the program that keeps them ("none"), to float64 rounding (T = 4)."""
     inp, st = _walk_inputs(body, np.random.default_rng(9))
     inp = jax.tree_util.tree_map(lambda a: a[:4, :4] if a.ndim == 2 and a.shape == (T_QP, T_QP) else a[:4], inp)
     inp = inp.replace(attn=inp.attn / jnp.sum(inp.attn, -1, keepdims=True))
     key = jax.random.PRNGKey(2)
-    assert CFG_QP.remat_resolved() == "quantities"  # this CPU's auto
+    assert CFG_QP.remat_resolved() == "quantities"  # the auto
 
     def grad_of(remat):
         cfg = CFG_QP.replace(remat=remat)

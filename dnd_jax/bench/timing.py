@@ -40,6 +40,12 @@ Method
   (batch 1 and the largest batch) and the training step are timed again with
   ``RolloutConfig.remat`` flipped (the dynamics quantities recomputed in the backward pass, or
   kept), the A/B that decides its "auto".
+- **Interleaved A/Bs** (``time_interleaved``): each of those flipped figures is timed on its own
+  like every other (``measure``), and then again in alternation with the default's compiled
+  program on the same inputs (A B, B A, …; ``"interleaved"``: both medians and their ratio).
+  Two programs timed one after the other can swap places on a machine whose speed drifts (the
+  2-core dev CPU did, NOTES); in alternation the drift slows both alike, so the ratio there is
+  the one that decides a default.
 - **Memory**: XLA's own accounting of each executable (argument, output, temporary bytes) and,
   where the device reports it (GPUs), ``memory_stats()['peak_bytes_in_use']`` after each stage.
 """
@@ -277,9 +283,50 @@ def time_calls(fn: Callable[[], Any], *, repeats: int, min_repeats: int, budget_
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
+    return _timing_of(times)
+
+
+def time_interleaved(calls: dict[str, Callable[[], Any]], *, repeats: int, min_repeats: int,
+                     budget_s: float, warmup: int = 1) -> dict[str, Timing]:
+    """Time several calls in alternation: each round calls every one of ``calls`` once, in an
+    order reversed every other round (A B, B A, …), until ``repeats`` rounds or ``budget_s``
+    seconds, at least ``min_repeats``. A machine whose speed drifts between one program's
+    timing and the next (NOTES: the 2-core dev CPU swings 2× within minutes) then slows every
+    call of a round alike, so the ratio of the medians is the A/B's, where two ``time_calls``
+    run one after the other can flip its sign.  → {name: Timing}"""
+    names = list(calls)
+    for _ in range(warmup):
+        for name in names:
+            calls[name]()
+    times: dict[str, list[float]] = {name: [] for name in names}
+    start = time.perf_counter()
+    rounds = 0
+    while rounds < repeats and (rounds < min_repeats or time.perf_counter() - start < budget_s):
+        for name in (names if rounds % 2 == 0 else names[::-1]):
+            t = time.perf_counter()
+            calls[name]()
+            times[name].append(time.perf_counter() - t)
+        rounds += 1
+    return {name: _timing_of(ts) for name, ts in times.items()}
+
+
+def _timing_of(times: list[float]) -> Timing:
     s = sorted(times)
     p90 = s[min(len(s) - 1, int(np.ceil(0.9 * len(s))) - 1)]
     return Timing(median_s=statistics.median(s), p90_s=p90, min_s=s[0], mean_s=statistics.fmean(s), n=len(s))
+
+
+def interleaved_ab(default: tuple[Callable, tuple], flipped: tuple[Callable, tuple], bcfg: BenchConfig) -> dict:
+    """An A/B's two compiled executables, each with its arguments, timed in alternation
+    (``time_interleaved``, ``bcfg``'s repeats, warm-up and budget; every output awaited).
+    → {"default_ms", "flipped_ms" (medians), "flipped_over_default" (their ratio: < 1 where the
+    flipped setting is faster), "n" (calls each)}"""
+    (f_a, a), (f_b, b) = default, flipped
+    t = time_interleaved({"default": lambda: _block(f_a(*a)), "flipped": lambda: _block(f_b(*b))},
+                         repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
+                         warmup=bcfg.warmup)
+    d, f = t["default"].median_s, t["flipped"].median_s
+    return {"default_ms": d * 1e3, "flipped_ms": f * 1e3, "flipped_over_default": f / d, "n": t["default"].n}
 
 
 # The host's share of a call (``dispatch_ms``) is timed for calls up to this long, this many times.
@@ -367,10 +414,13 @@ def _add_rates(fig: dict, b: int, frames_per_window: int) -> None:
 
 
 def sweep(make_fn: Callable[[int], Callable], make_args: Callable[[int], tuple], sizes, bcfg: BenchConfig,
-          frames_per_window: int, batch1: dict | None = None, profile: bool = False) -> list[dict]:
+          frames_per_window: int, batch1: dict | None = None, profile: bool = False,
+          executables: dict | None = None) -> list[dict]:
     """Batched figures for each B in ``sizes`` until a call exceeds ``max_call_s`` or memory
     runs out (module docstring). ``batch1``: the latency figure, reused as the B = 1 row.
-    ``profile``: the largest B measured here also gets a profiler summary (``bench.profile``)."""
+    ``profile``: the largest B measured here also gets a profiler summary (``bench.profile``).
+    ``executables``: filled with {B: compiled} for each B > 1 timed here (the same-run A/Bs'
+    defaults)."""
     rows = []
     last = None  # (B, compiled, its row) of the largest batch measured here
     for b in sizes:
@@ -380,6 +430,8 @@ def sweep(make_fn: Callable[[int], Callable], make_args: Callable[[int], tuple],
             try:
                 fig, compiled = measure(make_fn(b), make_args(b), bcfg)
                 last = (b, compiled, fig)
+                if executables is not None:
+                    executables[b] = compiled
             except Exception as e:
                 if _is_oom(e):
                     rows.append({"batch": b, "stopped": f"out of memory: {str(e).splitlines()[0][:200]}"})
@@ -465,10 +517,14 @@ def _finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig) -> tuple[dict, Callable | None]:
+def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
+                             ) -> tuple[dict, Callable | None]:
     """``measure``'s figures and executable for an opt-in kernel, or ``({"error": …}, None)``
     where it fails to compile or run (an experimental kernel must not cost the rest of the run)
-    or its motion is not finite (then its figures are dropped)."""
+    or its motion is not finite (then its figures are dropped). ``default``: the compiled
+    program it is the alternative to, on the same ``args``; the figures then also hold their
+    A/B timed in alternation (``"interleaved"``: ``interleaved_ab``), the one to read where the
+    machine drifts."""
     try:
         fig, compiled = measure(fn, args, bcfg)
         finite = _finite(compiled(*args))
@@ -476,13 +532,19 @@ def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig) -> tu
         return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}, None
     if not finite:
         return {"error": "the motion is not finite (NaN or inf)"}, None
+    if default is not None:
+        try:
+            fig["interleaved"] = interleaved_ab((default, args), (compiled, args), bcfg)
+        except Exception as e:  # noqa: BLE001 — e.g. out of memory with both programs' buffers
+            fig["interleaved_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
     return fig, compiled
 
 
-def _measure_opt_in_batch(fn: Callable, args: tuple, b: int, bcfg: BenchConfig) -> tuple[dict, Callable | None]:
+def _measure_opt_in_batch(fn: Callable, args: tuple, b: int, bcfg: BenchConfig, default: Callable | None = None
+                          ) -> tuple[dict, Callable | None]:
     """``_measure_opt_in_compiled`` for a call of ``b`` windows: its figures with the batch's
     rates (``_add_rates``), or its error beside the batch."""
-    fig, compiled = _measure_opt_in_compiled(fn, args, bcfg)
+    fig, compiled = _measure_opt_in_compiled(fn, args, bcfg, default)
     if compiled is not None:
         _add_rates(fig, b, bcfg.T)
     else:
@@ -490,9 +552,9 @@ def _measure_opt_in_batch(fn: Callable, args: tuple, b: int, bcfg: BenchConfig) 
     return fig, compiled
 
 
-def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig) -> dict:
+def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None) -> dict:
     """``_measure_opt_in_compiled``'s figures (or its error)."""
-    return _measure_opt_in_compiled(fn, args, bcfg)[0]
+    return _measure_opt_in_compiled(fn, args, bcfg, default)[0]
 
 
 def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
@@ -527,11 +589,12 @@ def _batched_route_setting(cfg: R.RolloutConfig, dtype) -> tuple[str, Any, Any, 
 
 
 def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], rows: list[dict],
-                          bcfg: BenchConfig, grad: bool = False) -> dict:
+                          bcfg: BenchConfig, grad: bool = False, defaults: dict | None = None) -> dict:
     """Each batched row (forward, or ``grad``: fwd+bwd) that ``_batched_route_setting`` acts on,
     measured again with that setting flipped: the same run's A/B for its default
     ({"tree_route" | "cholesky_route": [figures with batch and frames/s (or an error), the
-    largest forward with a profile summary when ``bcfg.profile``]}), or {} where there is none."""
+    largest forward with a profile summary when ``bcfg.profile``]}), or {} where there is none.
+    ``defaults``: ``sweep``'s {B: compiled} of ``rows``, for the interleaved A/B of each."""
     setting = _batched_route_setting(cfg, DTYPES[bcfg.dtype])
     if setting is None:
         return {}
@@ -542,7 +605,7 @@ def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], ro
     with _route_flipped(setting) as route:
         fn = batched(rollout_fn(cfg), grad)
         for b in big:
-            fig, compiled = _measure_opt_in_batch(fn, args(b), b, bcfg)
+            fig, compiled = _measure_opt_in_batch(fn, args(b), b, bcfg, (defaults or {}).get(b))
             if compiled is not None and bcfg.profile and not grad and b == big[-1]:
                 fig["profile"] = prof.profile_calls(lambda: _block(compiled(*args(b))))
             figs.append(fig)
@@ -555,17 +618,21 @@ def _remat_flipped(remat: str) -> str:
 
 
 def _remat_toggle(cfg: R.RolloutConfig, one: tuple, args: Callable[[int], tuple], rows: list[dict],
-                  bcfg: BenchConfig) -> dict:
+                  bcfg: BenchConfig, default1: Callable | None = None, defaults: dict | None = None) -> dict:
     """The fwd+bwd figures again with ``cfg.remat`` flipped (the same run's A/B for its
     "auto"): batch 1 on ``one`` and the largest batched row of ``rows`` that was timed.
+    ``default1``, ``defaults``: the default's compiled batch-1 and {B: compiled} batched
+    gradients, for the interleaved A/B of each.
     → {"remat": the flipped value, "batch1": figures, "batched": [figures with frames/s]}
     (an entry that fails carries its error)."""
     other = _remat_flipped(cfg.remat_resolved())
     flipped = cfg.replace(remat=other)
-    out = {"remat": other, "batch1": _measure_opt_in(rollout_grad_fn(flipped), one, bcfg), "batched": []}
+    out = {"remat": other, "batch1": _measure_opt_in(rollout_grad_fn(flipped), one, bcfg, default1), "batched": []}
     big = [r["batch"] for r in rows if r.get("batch", 1) > 1 and "median_ms" in r]
     if big:
-        out["batched"].append(_measure_opt_in_batch(batched(rollout_fn(flipped), True), args(big[-1]), big[-1], bcfg)[0])
+        b = big[-1]
+        out["batched"].append(_measure_opt_in_batch(batched(rollout_fn(flipped), True), args(b), b, bcfg,
+                                                    (defaults or {}).get(b))[0])
     return out
 
 
@@ -616,10 +683,10 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             out["batch1_variants"] = {"skipped": "not requested (variants=False)"}
             variants, opt_in = {}, {}
         if variants:  # the same program without this backend's speed settings, in the same run
-            out["batch1_without"] = {name: measure(rollout_fn(c), (body, inputs, init), bcfg)[0]
+            out["batch1_without"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg, exe)
                                      for name, c in variants.items()}
         if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
-            out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg)
+            out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg, exe)
                                     for name, c in opt_in.items()}
         cache: dict[int, tuple] = {}
 
@@ -630,32 +697,37 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
                 cache[b] = (body, to_device(bi, dtype), to_device(bs, dtype))
             return cache[b]
 
+        fwd_exes: dict[int, Callable] = {}
         out["batched"] = {
             "fwd": sweep(lambda b: batched(rollout_fn(cfg), False), args, bcfg.batch_sizes, bcfg,
-                         bcfg.T, batch1=fwd1, profile=bcfg.profile),
+                         bcfg.T, batch1=fwd1, profile=bcfg.profile, executables=fwd_exes),
         }
         if save is not None:  # what is done, should the opt-in take the process down
             save(out)
-        toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd"], bcfg)
+        toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd"], bcfg, defaults=fwd_exes)
+        fwd_exes.clear()
         if toggle:
             out["batched_opt_in"] = toggle
             if save is not None:
                 save(out)
         if bcfg.grad:
-            bwd1, _ = measure(rollout_grad_fn(cfg), (body, inputs, init), bcfg)
+            bwd1, bwd_exe = measure(rollout_grad_fn(cfg), (body, inputs, init), bcfg)
             out["batch1"]["fwd_bwd"] = bwd1
+            bwd_exes: dict[int, Callable] = {}
             out["batched"]["fwd_bwd"] = sweep(lambda b: batched(rollout_fn(cfg), True), args,
                                               bcfg.grad_batch_sizes or bcfg.batch_sizes, bcfg,
-                                              bcfg.T, batch1=bwd1)
+                                              bcfg.T, batch1=bwd1, executables=bwd_exes)
             if save is not None:
                 save(out)
-            toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd_bwd"], bcfg, grad=True)
+            toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd_bwd"], bcfg, grad=True,
+                                           defaults=bwd_exes)
             if toggle:
                 out.setdefault("batched_opt_in", {}).update(toggle)
             if save is not None:
                 save(out)
             out["fwd_bwd_remat_flipped"] = _remat_toggle(cfg, (body, inputs, init), args,
-                                                         out["batched"]["fwd_bwd"], bcfg)
+                                                         out["batched"]["fwd_bwd"], bcfg, bwd_exe, bwd_exes)
+            bwd_exes.clear()
         else:
             out["batch1"]["fwd_bwd"] = out["batched"]["fwd_bwd"] = {"skipped": "not requested (grad=False)"}
         cache.clear()
@@ -973,7 +1045,7 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         batch = {k: jnp.asarray(v, dtype) if v.dtype != bool else jnp.asarray(v)
                  for k, v in sample_train_batch(B, bcfg.T).items()}
         args = (params, opt.init(params), batch, jax.random.key(bcfg.seed))
-        out, _ = measure(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
+        out, step = measure(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
         _add_rates(out, B, bcfg.T)
         out["T"] = bcfg.T
         # The same run's A/B of the batch solve route (``_batched_route_setting``): the step's
@@ -981,12 +1053,12 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         setting = _batched_route_setting(M.rollout_config(mcfg, True), dtype)
         if setting is not None and B >= setting[3]:
             with _route_flipped(setting) as route:
-                alt, _ = _measure_opt_in_batch(train_lib.make_train_step(mcfg, tc, opt), args, B, bcfg)
+                alt, _ = _measure_opt_in_batch(train_lib.make_train_step(mcfg, tc, opt), args, B, bcfg, step)
             out["batch_route_opt_in"] = {route: alt}
         # and with the rollout's recomputation (``RolloutConfig.remat``) flipped
         other = _remat_flipped(M.rollout_config(mcfg, True).remat_resolved())
         flipped = mcfg.replace(rollout=mcfg.rollout.replace(remat=other))
-        alt, _ = _measure_opt_in_batch(train_lib.make_train_step(flipped, tc, opt), args, B, bcfg)
+        alt, _ = _measure_opt_in_batch(train_lib.make_train_step(flipped, tc, opt), args, B, bcfg, step)
         out["remat_flipped"] = {"remat": other, **alt}
     return out
 
@@ -1008,16 +1080,18 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
 INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
 
 
-def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig) -> dict:
+def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
+                             ) -> dict:
     """The window at batch 1 with HybrIK's Kabsch fit by Horn's form (``ik.KABSCH_METHOD =
     "horn"``, opt-in: no cuSOLVER call on a GPU) instead of the SVD, compiled and timed beside the
-    default (``_measure_opt_in``'s figures, or its error)."""
+    default (``_measure_opt_in``'s figures, or its error; ``default``: the default's compiled
+    window, for the interleaved A/B)."""
     from dnd_jax import ik
 
     before = ik.KABSCH_METHOD
     ik.KABSCH_METHOD = "horn"
     try:  # a new function object: jit must trace it afresh with the setting on
-        return _measure_opt_in(lambda *a: window(*a), args, bcfg)
+        return _measure_opt_in(lambda *a: window(*a), args, bcfg, default)
     finally:
         ik.KABSCH_METHOD = before
 
@@ -1060,7 +1134,7 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
             fwd1["profile"] = prof.profile_calls(lambda: _block(exe(params, crops, boxes, state)))
         fw["batch1"] = {"fwd": fwd1}
         save(fw)
-        fw["batch1_opt_in"] = {"horn_kabsch": _window_with_horn_kabsch(window, (params, crops, boxes, state), bcfg)}
+        fw["batch1_opt_in"] = {"horn_kabsch": _window_with_horn_kabsch(window, (params, crops, boxes, state), bcfg, exe)}
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
                 _, o = M.forward_window(p, mcfg, c, b_, K, st, k, train=True, first=first, dtype=dtype)
@@ -1193,6 +1267,22 @@ def _fmt_ms(fig: dict) -> str:
     return f"{fig['median_ms']:9.3f} {fig['p90_ms']:9.3f}{host}"
 
 
+def _interleaved_note(fig: dict) -> str:
+    """An A/B figure's ``"interleaved"`` record (``interleaved_ab``) as a suffix of its line."""
+    ab = fig.get("interleaved")
+    if not ab:
+        return ""
+    return (f"   interleaved: {ab['flipped_ms']:.3f} vs the default's {ab['default_ms']:.3f} ms "
+            f"(×{ab['flipped_over_default']:.3f}, {ab['n']} calls each)")
+
+
+def _opt_in_line(label: str, fig: dict) -> str:
+    """A batch-1 A/B figure's line of the rollout table: its figures or its error."""
+    if "error" in fig:
+        return f"  {label:32s} failed: {fig['error']}"
+    return f"  {label:32s} {fig['compile_s']:9.1f} {_fmt_ms(fig)}{_interleaved_note(fig)}"
+
+
 def _batched_opt_in_lines(ro: dict) -> list[str]:
     """The batched table's lines for ``ro["batched_opt_in"]`` (``_batched_route_toggle``)."""
     lines = []
@@ -1209,7 +1299,7 @@ def _batched_opt_in_lines(ro: dict) -> list[str]:
 def _batched_row(label: str, r: dict) -> str:
     """One row of the batched table."""
     return (f"  {label:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
-            f"{r['per_window_ms']:10.4f} {r['windows_per_s']:10.1f} {r['frames_per_s']:11.0f}")
+            f"{r['per_window_ms']:10.4f} {r['windows_per_s']:10.1f} {r['frames_per_s']:11.0f}{_interleaved_note(r)}")
 
 
 def format_table(res: dict) -> str:
@@ -1220,7 +1310,7 @@ def format_table(res: dict) -> str:
             f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {res['config']['dtype']}, T = {res['config']['T']}, "
             f"{env['date']}")
     if "skipped" in ro:
-        return "\n".join([head, "", f"rollout and peers: {ro['skipped']}", _format_model(res)])
+        return "\n".join([head, "", f"rollout and peers: {ro['skipped']}", _format_model(res), _format_profiles(res)])
     lines = [head, "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s} {'host ms':>9s}"]
     if res.get("peers", {}).get("reference", {}).get("timed_motion_finite") is False:
         lines[1:1] = ["", f"WARNING: the timed {ro['dtype']} rollout's motion is not finite (NaN or inf): "
@@ -1237,17 +1327,12 @@ def format_table(res: dict) -> str:
     if "batch1_variants" in ro:
         lines.append(f"  {'fwd, variants':32s} {ro['batch1_variants']['skipped']}")
     for name, f in ro.get("batch1_without", {}).items():
-        lines.append(f"  {'fwd, ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
+        lines.append(_opt_in_line("fwd, " + name, f))
     for name, f in ro.get("batch1_opt_in", {}).items():
-        if "error" in f:
-            lines.append(f"  {'fwd, with ' + name:32s} failed: {f['error']}")
-            continue
-        lines.append(f"  {'fwd, with ' + name:32s} {f['compile_s']:9.1f} {_fmt_ms(f)}")
+        lines.append(_opt_in_line("fwd, with " + name, f))
     rf = ro.get("fwd_bwd_remat_flipped")
     if rf:
-        f = rf["batch1"]
-        lines.append(f"  {'fwd+bwd, remat ' + rf['remat']:32s} " + (f"failed: {f['error']}" if "error" in f else
-                     f"{f['compile_s']:9.1f} {_fmt_ms(f)}"))
+        lines.append(_opt_in_line("fwd+bwd, remat " + rf["remat"], rf["batch1"]))
     if "settings" in ro:
         lines.append(f"  (settings: {ro['settings']})")
     for name, f in ro.get("step_parts", {}).items():
@@ -1350,7 +1435,8 @@ def _format_model(res: dict) -> str:
             for name, f in fw.get("batch1_opt_in", {}).items():
                 lines.append(f"  {'':12s} with {name}: " + (f"failed: {f['error']}" if "error" in f else
                              f"{f['median_ms']:9.3f} ms (compile {f['compile_s']:.1f} s)"
-                             + (f"   host {f['dispatch_ms']:.3f} ms" if "dispatch_ms" in f else "")))
+                             + (f"   host {f['dispatch_ms']:.3f} ms" if "dispatch_ms" in f else "")
+                             + _interleaved_note(f)))
             for r in fw["batched"]["fwd"]:
                 if "stopped" not in r and r["batch"] > 1:
                     lines.append(f"  {'':12s} batch {r['batch']:5d}: {r['per_window_ms']:9.3f} ms/window, "
@@ -1366,13 +1452,13 @@ def _format_model(res: dict) -> str:
                 lines.append(f"  {'':12s} with the {name.removesuffix('_route')} route: "
                              + (f"failed: {f['error']}" if "error" in f else
                                 f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
-                                f"{f['windows_per_s']:.1f} windows/s"))
+                                f"{f['windows_per_s']:.1f} windows/s" + _interleaved_note(f)))
             rf = ts.get("remat_flipped")
             if rf:
                 lines.append(f"  {'':12s} with remat {rf['remat']}: "
                              + (f"failed: {rf['error']}" if "error" in rf else
                                 f"{rf['median_ms']:9.3f} ms per step (compile {rf['compile_s']:.1f} s), "
-                                f"{rf['windows_per_s']:.1f} windows/s"))
+                                f"{rf['windows_per_s']:.1f} windows/s" + _interleaved_note(rf)))
         inf = model.get("infer", {})
         if "skipped" in inf:
             lines.append(f"  infer        {inf['skipped']}")
@@ -1390,4 +1476,4 @@ __all__ = ["BenchConfig", "CONFIGS", "DTYPES", "PEER_NAMES", "Timing", "batch_wi
            "bench_step_parts", "template_mj_model",
            "bench_peers", "bench_rollout", "bench_train_step", "batched", "environment", "format_table", "measure",
            "one_step_cost", "peak_device_memory", "rollout_fn", "rollout_grad_fn", "run",
-           "stance_window", "sweep", "time_calls", "to_device", "TOL_SAME_PROBLEM", "TOL_SOCP"]
+           "stance_window", "sweep", "time_calls", "time_interleaved", "interleaved_ab", "to_device", "TOL_SAME_PROBLEM", "TOL_SOCP"]
