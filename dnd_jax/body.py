@@ -52,6 +52,7 @@ is ``write_mjcf()`` at β = 0, and a test keeps the two equal).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 from typing import NamedTuple
@@ -338,48 +339,78 @@ def _capsule_inertia(mass, radius, half_len):
     return i_perp, i_axis
 
 
+@dataclasses.dataclass(frozen=True)
+class _SegmentTable:
+    """The segments' template geometry as arrays, one row per SMPL joint (``SEGMENTS`` in joint
+    order), with the compiled template's ids: what ``from_betas`` scales, all joints at once."""
+
+    body: np.ndarray          # (24,) MuJoCo body id
+    geom: np.ndarray          # (24,) its capsule's geom id
+    offset: np.ndarray        # (24, 3) body position in the parent's frame at β = 0, m
+    centre: np.ndarray        # (24, 3) capsule centre (= body COM) at β = 0, m
+    half_len: np.ndarray      # (24,) capsule half length at β = 0, m
+    radius: np.ndarray        # (24,) capsule radius at β = 0, m
+    mass: np.ndarray          # (24,) segment mass at β = 0, kg
+    offset_group: np.ndarray  # (24,) index into the length scales ℓ
+    geom_group: np.ndarray    # (24,) index into ℓ
+    radius_group: np.ndarray  # (24,) index into the radius scales ρ
+    axis_slot: np.ndarray     # (24, 3) bool: the principal moment that is the capsule's axial one
+    site: np.ndarray          # (4,) MuJoCo site id of each ``_SITES`` entry
+    site_pos: np.ndarray      # (4, 3) its position at β = 0, m
+    site_group: np.ndarray    # (4,) index into ℓ (its segment's geom group)
+
+
+@functools.lru_cache(maxsize=4)
+def _segment_table(dtype_name: str) -> _SegmentTable:
+    mj_model, _, body_id, site_id = _template(dtype_name)
+    segs = [SEGMENTS[n] for n in C.JOINT_NAMES]
+    f = np.asarray([seg.fromto for seg in segs], np.float64)  # (24, 6)
+    # MuJoCo sorts principal moments; our capsules' order is fixed by the template (checked in
+    # tests), so keep the template's order of (perp, perp, axis): the axial moment is the
+    # smallest for these capsules.
+    slot = np.argmin(np.asarray(mj_model.body_inertia)[body_id], axis=1)
+    return _SegmentTable(
+        body=np.asarray(body_id, np.int32), geom=np.asarray(mj_model.body_geomadr, np.int32)[body_id],
+        offset=np.asarray([seg.offset for seg in segs], np.float64),
+        centre=(f[:, :3] + f[:, 3:]) / 2.0, half_len=np.linalg.norm(f[:, 3:] - f[:, :3], axis=1) / 2.0,
+        radius=np.asarray([seg.radius for seg in segs], np.float64),
+        mass=TEMPLATE_MASS * np.asarray([seg.mass_pct for seg in segs], np.float64) / 100.0,
+        offset_group=np.asarray([_LG[seg.offset_group] for seg in segs], np.int32),
+        geom_group=np.asarray([_LG[seg.geom_group] for seg in segs], np.int32),
+        radius_group=np.asarray([_RG[seg.radius_group] for seg in segs], np.int32),
+        axis_slot=np.arange(3)[None, :] == slot[:, None],
+        site=np.asarray([site_id[C.CONTACT_SITES.index(name)] for name in _SITES], np.int32),
+        site_pos=np.asarray([pos for _, pos in _SITES.values()], np.float64),
+        site_group=np.asarray([_LG[SEGMENTS[bname].geom_group] for bname, _ in _SITES.values()], np.int32))
+
+
 def from_betas(betas, dtype=None) -> Body:
-    """Pure, differentiable, vmappable: betas (10,) → ``Body`` with that shape's model fields."""
+    """Pure, differentiable, vmappable: betas (10,) → ``Body`` with that shape's model fields.
+
+    Every segment at once (``_SegmentTable``): one scatter per model field, not one per joint
+    (at batch 1 on a GPU each is a kernel launch)."""
     betas = jnp.asarray(betas, dtype=dtype or jnp.result_type(float))
-    mj_model, m, body_id, site_id = _template(jnp.dtype(betas.dtype).name)
+    dt = betas.dtype
+    _, m, body_id, site_id = _template(jnp.dtype(dt).name)
+    tab = _segment_table(jnp.dtype(dt).name)
     ell, rho = _scales(betas)
-    body_pos = jnp.asarray(m.body_pos)
-    body_ipos = jnp.asarray(m.body_ipos)
-    body_mass = jnp.asarray(m.body_mass)
-    body_inertia = jnp.asarray(m.body_inertia)
-    geom_size = jnp.asarray(m.geom_size)
-    geom_pos = jnp.asarray(m.geom_pos)
-    site_pos = jnp.asarray(m.site_pos)
-    for i, name in enumerate(C.JOINT_NAMES):
-        seg = SEGMENTS[name]
-        bid, gid = int(body_id[i]), int(mj_model.body_geomadr[body_id[i]])
-        s_off = ell[_LG[seg.offset_group]]
-        s_geo = ell[_LG[seg.geom_group]]
-        s_rad = rho[_RG[seg.radius_group]]
-        body_pos = body_pos.at[bid].set(jnp.asarray(seg.offset, betas.dtype) * s_off)
-        f = np.asarray(seg.fromto)
-        centre = jnp.asarray((f[:3] + f[3:]) / 2.0, betas.dtype) * s_geo
-        half_len = float(np.linalg.norm(f[3:] - f[:3]) / 2.0) * s_geo
-        radius = seg.radius * s_rad
-        mass = TEMPLATE_MASS * seg.mass_pct / 100.0 * s_geo
-        i_perp, i_axis = _capsule_inertia(mass, radius, half_len)
-        # MuJoCo sorts principal moments; our capsules' order is fixed by the template (checked
-        # in tests), so keep the template's order of (perp, perp, axis).
-        tmpl = np.asarray(mj_model.body_inertia[bid])
-        axis_slot = int(np.argmin(tmpl))  # the axial moment is the smallest for these capsules
-        inertia = jnp.stack([i_axis if k == axis_slot else i_perp for k in range(3)])
-        body_ipos = body_ipos.at[bid].set(centre)
-        body_mass = body_mass.at[bid].set(mass)
-        body_inertia = body_inertia.at[bid].set(inertia)
-        geom_pos = geom_pos.at[gid].set(centre)
-        geom_size = geom_size.at[gid].set(jnp.stack([radius, half_len, jnp.zeros_like(radius)]))
-    for k, (site, (bname, pos)) in enumerate(_SITES.items()):
-        sid = int(site_id[C.CONTACT_SITES.index(site)])
-        s_geo = ell[_LG[SEGMENTS[bname].geom_group]]
-        site_pos = site_pos.at[sid].set(jnp.asarray(pos, betas.dtype) * s_geo)
-    model = m.replace(body_pos=body_pos, body_ipos=body_ipos, body_mass=body_mass,
-                      body_inertia=body_inertia, geom_size=geom_size, geom_pos=geom_pos,
-                      site_pos=site_pos)
+    s_off, s_geo, s_rad = ell[tab.offset_group], ell[tab.geom_group], rho[tab.radius_group]  # (24,)
+    centre = jnp.asarray(tab.centre, dt) * s_geo[:, None]
+    half_len = jnp.asarray(tab.half_len, dt) * s_geo
+    radius = jnp.asarray(tab.radius, dt) * s_rad
+    mass = jnp.asarray(tab.mass, dt) * s_geo
+    i_perp, i_axis = _capsule_inertia(mass, radius, half_len)
+    inertia = jnp.where(tab.axis_slot, i_axis[:, None], i_perp[:, None])  # (24, 3)
+    model = m.replace(
+        body_pos=jnp.asarray(m.body_pos).at[tab.body].set(jnp.asarray(tab.offset, dt) * s_off[:, None]),
+        body_ipos=jnp.asarray(m.body_ipos).at[tab.body].set(centre),
+        body_mass=jnp.asarray(m.body_mass).at[tab.body].set(mass),
+        body_inertia=jnp.asarray(m.body_inertia).at[tab.body].set(inertia),
+        geom_pos=jnp.asarray(m.geom_pos).at[tab.geom].set(centre),
+        geom_size=jnp.asarray(m.geom_size).at[tab.geom].set(
+            jnp.stack([radius, half_len, jnp.zeros_like(radius)], -1)),
+        site_pos=jnp.asarray(m.site_pos).at[tab.site].set(
+            jnp.asarray(tab.site_pos, dt) * ell[tab.site_group][:, None]))
     return Body(model=model, betas=betas, body_id=tuple(int(x) for x in body_id),
                 site_id=tuple(int(x) for x in site_id))
 
@@ -449,6 +480,12 @@ def standing_q(body: Body | None = None, heading: float = 0.0, dtype=None):
     return q.at[2].set(drop)
 
 
+# ``rest_offsets``' table: each joint's template offset (the root's row zero) and its length group
+# (index tables here are int32: see ``ik._LEVEL_ORDER``)
+_REST_OFFSET = np.asarray([np.zeros(3)] + [SEGMENTS[n].offset for n in C.JOINT_NAMES[1:]], np.float64)
+_REST_OFFSET_GROUP = np.asarray([0] + [_LG[SEGMENTS[n].offset_group] for n in C.JOINT_NAMES[1:]], np.int32)
+
+
 def rest_offsets(betas=None):
     """Joint offsets in the parent's frame at rest (SMPL axes), root row = 0.  (10,) → (24, 3).
 
@@ -456,11 +493,7 @@ def rest_offsets(betas=None):
     ``dynamics.joint_positions`` runs through MJX."""
     b = jnp.zeros(N_BETAS) if betas is None else jnp.asarray(betas)
     ell, _ = _scales(b)
-    rows = [jnp.zeros(3, ell.dtype)]
-    for name in C.JOINT_NAMES[1:]:
-        seg = SEGMENTS[name]
-        rows.append(jnp.asarray(seg.offset, ell.dtype) * ell[_LG[seg.offset_group]])
-    return jnp.stack(rows)
+    return jnp.asarray(_REST_OFFSET, ell.dtype) * ell[_REST_OFFSET_GROUP][:, None]
 
 
 def bone_lengths(betas=None):

@@ -78,7 +78,7 @@ def swing_rotation(t, p):
     c = jnp.sum(t * p, axis=-1)
     K = rot.skew(k)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=K.dtype), K.shape)
-    return eye + K + (K @ K) / jnp.maximum(1.0 + c, _SWING_FLOOR)[..., None, None]
+    return eye + K + rot.matmul3(K, K) / jnp.maximum(1.0 + c, _SWING_FLOOR)[..., None, None]
 
 
 def twist_rotation(axis, cos_sin):
@@ -88,7 +88,7 @@ def twist_rotation(axis, cos_sin):
     A = rot.skew(axis)
     c, s = cos_sin[..., 0], cos_sin[..., 1]
     eye = jnp.broadcast_to(jnp.eye(3, dtype=A.dtype), A.shape)
-    return eye + s[..., None, None] * A + (1.0 - c)[..., None, None] * (A @ A)
+    return eye + s[..., None, None] * A + (1.0 - c)[..., None, None] * rot.matmul3(A, A)
 
 
 # The Kabsch fit's method: "svd" (default, ``jnp.linalg.svd``) or "horn" (opt-in, below). On a
@@ -196,9 +196,12 @@ def twist_axes(betas=None):
 
     Row i − 1 belongs to joint i (module docstring: child bone, or the joint's own bone for a
     leaf)."""
-    o = body_lib.rest_offsets(betas)  # (24, 3)
-    rows = [o[TWIST_CHILD[i]] if TWIST_CHILD[i] >= 0 else o[i] for i in range(1, C.N_JOINTS)]
-    return _unit(jnp.stack(rows))
+    return _unit(body_lib.rest_offsets(betas)[_TWIST_BONE])
+
+
+# The row of ``rest_offsets`` that carries joint i's twist axis, i = 1..23: its child's bone, or
+# for a leaf its own
+_TWIST_BONE = np.asarray([TWIST_CHILD[i] if TWIST_CHILD[i] >= 0 else i for i in range(1, C.N_JOINTS)], np.int32)
 
 
 def twist_from_rotations(local_rotations, betas=None):
@@ -228,24 +231,105 @@ def _check(name, x, shape):
         raise ValueError(f"{name}: expected shape {shape}, got {got}")
 
 
+# The order ``solve_rotations`` solves the joints in: "levels" (default) — every joint of one
+# depth of the tree at once, the 23 twists at once before them — or "joints", one joint after
+# another in SMPL order (the same rotations to rounding; kept as the benchmark's same-run A/B,
+# ``forward_window.batch1_opt_in``). The tree is 9 levels deep against 24 joints, and at batch 1
+# on a GPU each joint's small ops are kernels of their own, each a launch the host pays for:
+# the model window is host-bound there (benchmarks/NOTES.md, 2026-12-23).
+SOLVE_ORDER = "levels"
+SOLVE_ORDERS = ("levels", "joints")
+
+
+def _depths() -> tuple[int, ...]:
+    d = [0] * C.N_JOINTS
+    for i in range(1, C.N_JOINTS):
+        d[i] = d[C.PARENTS[i]] + 1
+    return tuple(d)
+
+
+DEPTH = _depths()  # joint i's number of ancestors
+# The joints whose global frame a child needs (all but the leaves), by depth; within a level,
+# single-child joints first, then the Procrustes ones: ((0,), (1, 2, 3), …, (7, 8, 9), …, (20, 21)).
+SOLVE_LEVELS = tuple(
+    level for level in (
+        tuple(sorted((i for i in range(C.N_JOINTS) if DEPTH[i] == d and CHILDREN[i]),
+                     key=lambda i: (len(CHILDREN[i]) > 1, i)))
+        for d in range(max(DEPTH) + 1))
+    if level)
+
+
 def solve_rotations(joints, twist_cos_sin, betas=None):
     """HybrIK: joint positions + twist → local joint rotations (root global).
 
     joints (24, 3) in any frame (the camera frame in use), m; twist_cos_sin (23, 2) unit
     (cos φ_i, sin φ_i) pairs, row i − 1 for joint i (normalised here); betas (10,) or None.
     Returns (24, 3, 3): row 0 the root's rotation in the joints' frame, row i joint i's
-    rotation relative to its parent. Joints are solved parent before child (SMPL order is
-    topological), each target bone direction taken into the parent's solved frame."""
+    rotation relative to its parent. Each joint's target bone directions are taken into its
+    parent's solved frame, so parents are solved before children: level by level of the tree
+    (``SOLVE_ORDER``), or one joint after another (SMPL order is topological)."""
     joints = jnp.asarray(joints)
     _check("joints", joints, (C.N_JOINTS, 3))
     _check("twist_cos_sin", twist_cos_sin, (N_TWIST, 2))
+    if SOLVE_ORDER not in SOLVE_ORDERS:
+        raise ValueError(f"ik.SOLVE_ORDER: expected one of {SOLVE_ORDERS}, got {SOLVE_ORDER!r}")
     dtype = joints.dtype
     offsets = body_lib.rest_offsets(betas).astype(dtype)  # (24, 3)
     rest_dir = _unit(offsets)  # row 0 (the root, zero offset) is never used
     cs = jnp.asarray(twist_cos_sin, dtype)
     cs = cs / jnp.sqrt(jnp.maximum(jnp.sum(cs * cs, -1, keepdims=True), _TINY_SQ))
     axes = twist_axes(betas).astype(dtype)  # (23, 3)
+    if SOLVE_ORDER == "levels":
+        return _solve_by_levels(joints, rest_dir, twist_rotation(axes, cs))
+    return _solve_by_joints(joints, rest_dir, axes, cs)
 
+
+# Where each joint's local rotation sits in ``_solve_by_levels``' concatenation (the levels in
+# turn, then the leaves), and each level's joints' parents in the level above's rows.
+# (int32: a module-level int64 index array failed to trace under ``jax.enable_x64(False)`` once
+# an x64 trace had used it — lax.add of int64 and int32 in JAX 0.10.2's index normalisation.)
+_LEVEL_ORDER = np.asarray([i for level in SOLVE_LEVELS for i in level] + list(LEAVES), np.int32)
+_FROM_LEVEL_ORDER = np.argsort(_LEVEL_ORDER).astype(np.int32)
+_PARENT_ROW = tuple(
+    np.asarray([SOLVE_LEVELS[d - 1].index(C.PARENTS[i]) for i in level], np.int32) if d else None
+    for d, level in enumerate(SOLVE_LEVELS))
+
+
+def _solve_by_levels(joints, rest_dir, twist):
+    """``solve_rotations`` one depth of the tree at a time: each level's single-child joints
+    by one batched swing (times their twists, all 23 found at once: ``twist`` (23, 3, 3)), its
+    Procrustes joint (the pelvis at depth 0, spine3 at 3) by its own fit; the leaves are their
+    twists. 3 × 3 products written out (``rot.matmul3``: no dot kernels on a GPU)."""
+    dtype = joints.dtype
+    rows = []  # each level's local rotations, in its SOLVE_LEVELS order
+    G_prev = None  # the level above's global rotations, same order
+    for d, level in enumerate(SOLVE_LEVELS):
+        n = len(level)
+        G_par = (jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3)) if G_prev is None
+                 else G_prev[_PARENT_ROW[d]])  # (n, 3, 3)
+        single = [k for k, i in enumerate(level) if len(CHILDREN[i]) == 1]
+        parts = []
+        if single:
+            s = np.asarray([level[k] for k in single])
+            c = np.asarray([CHILDREN[i][0] for i in s])
+            G_s = G_par[np.asarray(single)]
+            target = _unit(rot.matvec3(jnp.swapaxes(G_s, -1, -2), joints[c] - joints[s]))  # G_paᵀ (J_c − J_i)
+            parts.append(rot.matmul3(swing_rotation(rest_dir[c], target), twist[s - 1]))
+        for k in range(len(single), n):  # Procrustes over all child bones (pelvis, spine3)
+            i = level[k]
+            idx = np.asarray(CHILDREN[i])
+            target = _unit(rot.matvec3(jnp.swapaxes(G_par[k], -1, -2)[None], joints[idx] - joints[i]))
+            parts.append(procrustes_rotation(rest_dir[idx], target)[None])
+        R = parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+        rows.append(R)
+        G_prev = R if d == 0 else rot.matmul3(G_par, R)
+    rows.append(twist[np.asarray(LEAVES) - 1])  # leaves: twist only (module docstring)
+    return jnp.concatenate(rows)[_FROM_LEVEL_ORDER]
+
+
+def _solve_by_joints(joints, rest_dir, axes, cs):
+    """``solve_rotations`` one joint after another, in SMPL order."""
+    dtype = joints.dtype
     local = [None] * C.N_JOINTS
     glob = [None] * C.N_JOINTS
     for i in range(C.N_JOINTS):

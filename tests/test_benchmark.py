@@ -85,9 +85,11 @@ def test_json_has_every_figure(result):
     assert "train step" in table and "per step of 2 windows" in table and "with the cholesky route" in table
     assert f"fwd+bwd, remat {flipped}" in table and f"with remat {flipped}:" in table
     assert table.count("interleaved:") >= 2
-    if "skipped" not in model["forward_window"]:  # the opt-in Kabsch by Horn's form, timed beside
-        assert "median_ms" in model["forward_window"]["batch1_opt_in"]["horn_kabsch"]
-        assert "with horn_kabsch" in table
+    if "skipped" not in model["forward_window"]:  # Horn's Kabsch and the IK joint by joint, timed beside
+        for name in ("horn_kabsch", "ik_by_joint"):
+            fig = model["forward_window"]["batch1_opt_in"][name]
+            assert "median_ms" in fig and fig["interleaved"]["n"] >= 2, name
+            assert f"with {name}" in table
     # --profile: a profiler summary of the batch-1 and the largest batched rollout (and of the
     # model window and infer where they ran), each with the runtime's events of 3 calls.
     labels = [label for label, _ in timing._profiled(js)]

@@ -123,12 +123,21 @@ def test_project_float32_close_to_float64(states):
     assert out32.qd.dtype == jnp.float32
     err = np.abs(np.asarray(out32.qd, np.float64) - np.asarray(out64.qd)).max()
     assert err <= 1e-3 * np.abs(np.asarray(out64.qd)).max(), err
-    # The contact velocities stay inside their boxes, to float32 rounding: of the bounds, and of
-    # A x* itself, a 78-term sum whose rounding (≈ 1e-5 here) scales with the contact's speed.
+    # The contact velocities stay inside their boxes, to float32 rounding of A x*: a sum of
+    # n = 78 products, whose rounding is bounded by γ_n Σ_k |A_rk| |x_k|, γ_n = n u / (1 − n u),
+    # u = 2⁻²⁴ (Higham, Accuracy and Stability of Numerical Algorithms, 2nd ed., Eq. 3.5); it
+    # scales with the terms, not with the sum (a slow contact of a fast body rounds like the body).
+    # Twice that: the solver clamps the binding rows in its own float32 evaluation of them, and
+    # the returned A x* is a second one (on the 2-core dev CPU of 2026-12-23 the worst excess over
+    # a box was 1.17 γ_n Σ|A||x|; the one before it, 0.58 γ_n).
     half = 0.01 / np.maximum(states["b"], 1e-3)
     v = np.asarray(out32.vel_world)
-    speed = np.abs(v).max(axis=-1, keepdims=True)
-    assert np.all(np.abs(v[..., :2]) <= half[..., None] * (1 + 1e-4) + 1e-5 + 1e-4 * speed)
+    A = np.asarray(jax.vmap(contact.world_velocity_rows)(jnp.asarray(states["jac_site"], jnp.float32),
+                                                         jnp.asarray(states["R_cam"], jnp.float32)), np.float64)
+    x = np.concatenate([np.asarray(out32.qd), np.asarray(out32.qd_trans)], -1).astype(np.float64)
+    n, u = A.shape[-1], 2.0 ** -24
+    rounding = n * u / (1 - n * u) * np.einsum("bcrk,bk->bcr", np.abs(A), np.abs(x))  # (N, nc, 3)
+    assert np.all(np.abs(v[..., :2]) <= half[..., None] * (1 + u) + 2.0 * rounding[..., :2])
 
 
 def test_converges_within_default_steps(states):

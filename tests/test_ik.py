@@ -282,3 +282,25 @@ def test_ik_with_horn_kabsch_matches_svd(cases, monkeypatch):
     monkeypatch.setattr(ik, "KABSCH_METHOD", "horn")
     got = jax.jit(jax.vmap(ik.solve_rotations, in_axes=(0, 0, None)))(joints, cs, c["betas"])
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-10)
+
+
+def test_ik_by_levels_equals_joint_by_joint(cases, monkeypatch):
+    """The default order (``SOLVE_ORDER = "levels"``: each depth of the tree at once) gives the
+    rotations of solving one joint after another in SMPL order, on noisy joints of a random
+    shape (float64); the levels hold every non-leaf joint once, each after its parent's."""
+    c = cases[3]
+    rng = np.random.default_rng(12)
+    joints = jnp.asarray(c["joints"] + 0.03 * rng.normal(size=c["joints"].shape))
+    cs = ik.twist_to_cos_sin(jnp.asarray(rng.uniform(-3, 3, (len(joints), ik.N_TWIST))))
+    solve = lambda: jax.jit(jax.vmap(ik.solve_rotations, in_axes=(0, 0, None)))(joints, cs, c["betas"])  # noqa: E731
+    assert ik.SOLVE_ORDER == "levels"
+    by_levels = solve()
+    monkeypatch.setattr(ik, "SOLVE_ORDER", "joints")
+    np.testing.assert_allclose(np.asarray(by_levels), np.asarray(solve()), atol=1e-12)
+    flat = [i for level in ik.SOLVE_LEVELS for i in level]
+    assert sorted(flat + list(ik.LEAVES)) == list(range(C.N_JOINTS))
+    depth_of = {i: d for d, level in enumerate(ik.SOLVE_LEVELS) for i in level}
+    assert all(depth_of[C.PARENTS[i]] == depth_of[i] - 1 for i in flat if i)
+    monkeypatch.setattr(ik, "SOLVE_ORDER", "tree")
+    with pytest.raises(ValueError, match="ik.SOLVE_ORDER"):
+        ik.solve_rotations(joints[0], cs[0], c["betas"])

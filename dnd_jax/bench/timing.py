@@ -31,8 +31,9 @@ Method
 - **Profile** (``profile``, off unless asked): after their timing, the batch-1 and the largest
   batched rollout, the model window and ``infer`` are called three more times under JAX's
   profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
-- **Same-run A/Bs on a GPU**: the kernels "auto" leaves off (Eq. 9's other Pallas kernels, the
-  Horn Kabsch) are timed at batch 1 beside the default, and the batched rows again with the
+- **Same-run A/Bs on a GPU**: the kernels "auto" leaves off (Eq. 9's other Pallas kernels; on
+  every backend the window's ``WINDOW_OPT_INS``: the Horn Kabsch, the IK joint by joint) are
+  timed at batch 1 beside the default, and the batched rows again with the
   batch's solve route flipped (the dense Cholesky or the block factorisation over the tree:
   ``linalg.CPU_BATCHED_TREE`` on the CPU, ``linalg.LARGE_BATCH_ROUTE`` over
   ``linalg.KERNEL_MAX_BATCH`` on a GPU), so each default is decided on one machine in one
@@ -1080,20 +1081,27 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
 INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
 
 
-def _window_with_horn_kabsch(window: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
-                             ) -> dict:
-    """The window at batch 1 with HybrIK's Kabsch fit by Horn's form (``ik.KABSCH_METHOD =
-    "horn"``, opt-in: no cuSOLVER call on a GPU) instead of the SVD, compiled and timed beside the
-    default (``_measure_opt_in``'s figures, or its error; ``default``: the default's compiled
-    window, for the interleaved A/B)."""
+# The window's same-run A/Bs of ``dnd_jax.ik``'s settings: name → (setting, the other value)
+WINDOW_OPT_INS = {
+    "horn_kabsch": ("KABSCH_METHOD", "horn"),  # Kabsch by Horn's form (no cuSOLVER call on a GPU)
+    "ik_by_joint": ("SOLVE_ORDER", "joints"),  # the IK one joint at a time (the default: by levels)
+}
+
+
+def _window_with(name: str, window: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
+                 ) -> dict:
+    """The window at batch 1 with ``WINDOW_OPT_INS[name]``'s ``ik`` setting flipped, compiled and
+    timed beside the default (``_measure_opt_in``'s figures, or its error; ``default``: the
+    default's compiled window, for the interleaved A/B)."""
     from dnd_jax import ik
 
-    before = ik.KABSCH_METHOD
-    ik.KABSCH_METHOD = "horn"
+    attr, value = WINDOW_OPT_INS[name]
+    before = getattr(ik, attr)
+    setattr(ik, attr, value)
     try:  # a new function object: jit must trace it afresh with the setting on
         return _measure_opt_in(lambda *a: window(*a), args, bcfg, default)
     finally:
-        ik.KABSCH_METHOD = before
+        setattr(ik, attr, before)
 
 
 def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda fw: None) -> tuple[dict, dict]:
@@ -1134,7 +1142,8 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
             fwd1["profile"] = prof.profile_calls(lambda: _block(exe(params, crops, boxes, state)))
         fw["batch1"] = {"fwd": fwd1}
         save(fw)
-        fw["batch1_opt_in"] = {"horn_kabsch": _window_with_horn_kabsch(window, (params, crops, boxes, state), bcfg, exe)}
+        fw["batch1_opt_in"] = {name: _window_with(name, window, (params, crops, boxes, state), bcfg, exe)
+                               for name in WINDOW_OPT_INS}
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
                 _, o = M.forward_window(p, mcfg, c, b_, K, st, k, train=True, first=first, dtype=dtype)
