@@ -307,15 +307,15 @@ def _solve_by_levels(joints, rest_dir, twist):
         n = len(level)
         G_par = (jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3)) if G_prev is None
                  else G_prev[_PARENT_ROW[d]])  # (n, 3, 3)
-        single = [k for k, i in enumerate(level) if len(CHILDREN[i]) == 1]
+        n_single = sum(len(CHILDREN[i]) == 1 for i in level)  # they come first in a level
         parts = []
-        if single:
-            s = np.asarray([level[k] for k in single])
+        if n_single:
+            s = np.asarray(level[:n_single])
             c = np.asarray([CHILDREN[i][0] for i in s])
-            G_s = G_par[np.asarray(single)]
+            G_s = G_par if n_single == n else G_par[:n_single]
             target = _unit(rot.matvec3(jnp.swapaxes(G_s, -1, -2), joints[c] - joints[s]))  # G_paᵀ (J_c − J_i)
             parts.append(rot.matmul3(swing_rotation(rest_dir[c], target), twist[s - 1]))
-        for k in range(len(single), n):  # Procrustes over all child bones (pelvis, spine3)
+        for k in range(n_single, n):  # Procrustes over all child bones (pelvis, spine3)
             i = level[k]
             idx = np.asarray(CHILDREN[i])
             target = _unit(rot.matvec3(jnp.swapaxes(G_par[k], -1, -2)[None], joints[idx] - joints[i]))

@@ -518,6 +518,11 @@ def _finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
+def _error_text(e: Exception) -> str:
+    """An exception as its type and the first line of its message (at most 300 characters)."""
+    return f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+
+
 def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
                              ) -> tuple[dict, Callable | None]:
     """``measure``'s figures and executable for an opt-in kernel, or ``({"error": …}, None)``
@@ -530,14 +535,14 @@ def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig, defau
         fig, compiled = measure(fn, args, bcfg)
         finite = _finite(compiled(*args))
     except Exception as e:  # noqa: BLE001 — recorded, not hidden
-        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}, None
+        return {"error": _error_text(e)}, None
     if not finite:
         return {"error": "the motion is not finite (NaN or inf)"}, None
     if default is not None:
         try:
             fig["interleaved"] = interleaved_ab((default, args), (compiled, args), bcfg)
         except Exception as e:  # noqa: BLE001 — e.g. out of memory with both programs' buffers
-            fig["interleaved_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+            fig["interleaved_error"] = _error_text(e)
     return fig, compiled
 
 
@@ -728,7 +733,6 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
                 save(out)
             out["fwd_bwd_remat_flipped"] = _remat_toggle(cfg, (body, inputs, init), args,
                                                          out["batched"]["fwd_bwd"], bcfg, bwd_exe, bwd_exes)
-            bwd_exes.clear()
         else:
             out["batch1"]["fwd_bwd"] = out["batched"]["fwd_bwd"] = {"skipped": "not requested (grad=False)"}
         cache.clear()
