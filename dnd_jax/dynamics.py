@@ -89,7 +89,7 @@ from dnd_jax import kinematic_tree as kt
 from dnd_jax.body import Body, paper_to_qpos
 from dnd_jax.mjx_backend import mjx
 from dnd_jax.precision import physics
-from dnd_jax.rotations import matmul3, matvec3, skew
+from dnd_jax.rotations import cross3, matmul3, matvec3, skew
 
 
 @struct.dataclass
@@ -268,7 +268,7 @@ def quantities(body: Body, q, qd, gravity=None) -> Quantities:
     mass, M, s_axes, Y = _mass_matrix(body, pos)
     inertia = pos.inertia
     force = mass[:, None] * (dv - g)  # Newton at each COM
-    torque = matvec3(inertia, dw) + jnp.cross(w, matvec3(inertia, w))  # Euler
+    torque = matvec3(inertia, dw) + cross3(w, matvec3(inertia, w))  # Euler
     bias = _generalized_force(s_axes, _com_about_root(pos), force, torque)
     return Quantities(M=M, bias=bias, com=pos.com, mass=mass, jac_com=pos.jac_com, jacr_com=pos.jacr_com,
                       jac_site=pos.jac_site, site_pos=pos.site_pos, joints=pos.frames.pos,
@@ -282,7 +282,7 @@ def _spatial_axes(fr: kt.Frames):
     translates along its axis.  → (75, 6)"""
     hinge = kt.structure().is_hinge[:, None]
     return jnp.concatenate([jnp.where(hinge, fr.axes, 0.0),
-                            jnp.where(hinge, jnp.cross(fr.anchors - fr.pos[0], fr.axes), fr.axes)], -1)
+                            jnp.where(hinge, cross3(fr.anchors - fr.pos[0], fr.axes), fr.axes)], -1)
 
 
 def _com_about_root(pos: kt.Positions):
@@ -306,7 +306,7 @@ def _body_velocities(s_axes, com, qd):
     desc = _crb_structure()[0]  # desc.T[b, a]: a is b or an ancestor of b
     V = jnp.asarray(desc.T, s_axes.dtype) @ _per_body(s_axes * qd[:, None])  # (24, 6)
     w = V[:, :3]
-    return V[:, 3:] + jnp.cross(w, com), w
+    return V[:, 3:] + cross3(w, com), w
 
 
 def _generalized_force(s_axes, com, force, torque):
@@ -317,7 +317,7 @@ def _generalized_force(s_axes, com, force, torque):
     _, dof_body = _matvec_structure()
     tail = force.shape[2:]
     f, n = force.reshape(force.shape[:2] + (-1,)), torque.reshape(torque.shape[:2] + (-1,))
-    wrench = jnp.concatenate([n + jnp.cross(com[:, :, None], f, axis=1), f], 1)  # (24, 6, c)
+    wrench = jnp.concatenate([n + cross3(com[:, :, None], f, axis=1), f], 1)  # (24, 6, c)
     sub = jnp.einsum("bd,dic->bic", jnp.asarray(desc, s_axes.dtype), wrench)
     return jnp.einsum("ki,kic->kc", s_axes, sub[dof_body]).reshape((-1,) + tail)
 

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from dnd_jax.constants import GRAVITY
-from dnd_jax.rotations import matvec3
+from dnd_jax.rotations import cross3, matvec3
 
 
 def normalize_gravity(g, magnitude: float = GRAVITY):
@@ -76,17 +76,17 @@ def inertial_wrench(mass, com, com_vel, a_ine, omega, omega_dot=None, inertia=No
 
     mass (nb,), com, com_vel, body_omega (nb, 3), inertia (nb, 3, 3), a_ine, omega, omega_dot (3,)
     → (nb, 3), (nb, 3) or None."""
-    w = jnp.broadcast_to(omega, com.shape)
-    acc = a_ine + jnp.cross(w, jnp.cross(w, com)) + 2.0 * jnp.cross(w, com_vel)
+    w = omega  # (3,): broadcast against the bodies' (nb, 3) by cross3
+    acc = a_ine + cross3(w, cross3(w, com)) + 2.0 * cross3(w, com_vel)
     if omega_dot is not None:
-        acc = acc + jnp.cross(jnp.broadcast_to(omega_dot, com.shape), com)
+        acc = acc + cross3(omega_dot, com)
     force = -mass[:, None] * acc
     if inertia is None:
         return force, None
     Iw = matvec3(inertia, omega)             # I ω
     Iwb = matvec3(inertia, body_omega)       # I ω_b
-    torque = (jnp.cross(w, Iw) + jnp.cross(w, Iwb) + jnp.cross(body_omega, Iw)
-              - matvec3(inertia, jnp.cross(body_omega, w)))
+    torque = (cross3(w, Iw) + cross3(w, Iwb) + cross3(body_omega, Iw)
+              - matvec3(inertia, cross3(body_omega, w)))
     if omega_dot is not None:
         torque = torque + matvec3(inertia, omega_dot)
     return force, -torque

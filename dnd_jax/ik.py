@@ -74,7 +74,7 @@ def swing_rotation(t, p):
     """Minimal rotation taking unit ``t`` to unit ``p``: ``I + [k]× + [k]×²/(1 + c)``.
 
     (..., 3), (..., 3) → (..., 3, 3); k = t × p, c = t · p (module docstring)."""
-    k = jnp.cross(t, p)
+    k = rot.cross3(t, p)
     c = jnp.sum(t * p, axis=-1)
     K = rot.skew(k)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=K.dtype), K.shape)
@@ -159,7 +159,7 @@ def _kabsch_normal(P):
     tr(Rᵀ H) has P symmetric; G is positive definite at a strict maximum (singular only when
     the fit is not unique: the ô_k all parallel)."""
     G = jnp.trace(P) * jnp.eye(3, dtype=P.dtype) - 0.5 * (P + P.T)
-    adj = jnp.stack([jnp.cross(G[1], G[2]), jnp.cross(G[2], G[0]), jnp.cross(G[0], G[1])])  # symmetric
+    adj = jnp.stack([rot.cross3(G[1], G[2]), rot.cross3(G[2], G[0]), rot.cross3(G[0], G[1])])  # symmetric
     return adj, jnp.sum(G[0] * adj[0])
 
 

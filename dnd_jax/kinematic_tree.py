@@ -40,7 +40,7 @@ from flax import struct
 
 from dnd_jax import constants as C
 from dnd_jax.body import Body, _template
-from dnd_jax.rotations import euler_to_matrix, matmul3, matvec3, quat_to_matrix
+from dnd_jax.rotations import cross3, euler_to_matrix, matmul3, matvec3, quat_to_matrix
 
 N = C.N_JOINTS  # 24 bodies, SMPL order
 SLIDE, HINGE = 2, 3  # mjtJoint
@@ -163,7 +163,7 @@ def point_jacobians(fr: Frames, points, bodies):
     tree = structure()
     carry = jnp.asarray(tree.carries[np.asarray(bodies)], points.dtype)[:, :, None]  # (n, 75, 1)
     hinge = tree.is_hinge[None, :, None]
-    moment = jnp.cross(fr.axes[None], points[:, None, :] - fr.anchors[None])          # (n, 75, 3)
+    moment = cross3(fr.axes[None], points[:, None, :] - fr.anchors[None])              # (n, 75, 3)
     jacp = carry * jnp.where(hinge, moment, fr.axes[None])
     jacr = carry * jnp.where(hinge, fr.axes[None], 0.0)
     return jacp.transpose(0, 2, 1), jacr.transpose(0, 2, 1)

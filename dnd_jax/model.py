@@ -35,6 +35,7 @@ from flax import struct
 from dnd_jax import body as body_lib
 from dnd_jax import constants as C
 from dnd_jax import contact, dynamics, forces, rollout
+from dnd_jax import rotations as rot
 from dnd_jax.nets import baselines, pd_controller
 from dnd_jax.nets.backbone import backbone_to_motion
 from dnd_jax.nets.config import BackboneConfig, NetConfig
@@ -176,7 +177,7 @@ def gravity_aligned_camera(g_cam):
     ex = jnp.asarray([1.0, 0.0, 0.0], g_cam.dtype)
     x = ex - jnp.dot(ex, z) * z
     x = x / jnp.linalg.norm(x)
-    y = jnp.cross(z, x)
+    y = rot.cross3(z, x)
     return jnp.stack([x, y, z], axis=1)  # columns: the world axes in camera coordinates
 
 

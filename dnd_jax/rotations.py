@@ -31,6 +31,7 @@ tests check every function against ``scipy.spatial.transform.Rotation`` as the r
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 _SMALL_ANGLE = 1e-4  # below this θ, Taylor series: exact to float32 and float64 rounding
 
@@ -59,6 +60,22 @@ def matmul3(a, b):
 def matvec3(a, v):
     """``a @ v`` for 3 × 3 blocks (see ``matmul3``).  (..., 3, 3) and (..., 3), broadcast → (..., 3)."""
     return a[..., :, 0] * v[..., None, 0] + a[..., :, 1] * v[..., None, 1] + a[..., :, 2] * v[..., None, 2]
+
+
+def cross3(a, b, axis: int = -1):
+    """``a × b``, written out over ``axis`` (the vectors' axis of both, and of the result).
+    (..., 3) and (..., 3), batch dimensions broadcast (a (3,) against (n, 3) needs no
+    ``broadcast_to``) → (..., 3).
+
+    Why not ``jnp.cross``: it broadcasts both arguments to one shape, stacks the three components
+    on a new leading axis and moves that axis last. On a GPU XLA turned those broadcast
+    components into kernels of their own — in the rollout's step the inertial wrench's cross
+    products with the camera's ω were 24 one-column broadcast kernels per 4 steps (the H100's
+    compiled window, benchmarks/NOTES.md); here the scalar components fuse into their products."""
+    a0, a1, a2 = (lax.index_in_dim(a, i, axis, keepdims=False) for i in range(3))
+    b0, b1, b2 = (lax.index_in_dim(b, i, axis, keepdims=False) for i in range(3))
+    out = jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    return out if axis in (-1, out.ndim - 1) else jnp.moveaxis(out, -1, axis)
 
 
 def euler_to_matrix(e):

@@ -25,7 +25,8 @@ _NAMES = ("euler_to_matrix", "matrix_to_euler", "euler_rate_matrix", "axis_angle
           "matrix_to_axis_angle", "euler_to_quat", "quat_to_euler", "axis_angle_to_euler",
           "euler_to_axis_angle", "quat_mul", "quat_conj", "quat_slerp", "geodesic_angle", "skew",
           "unwrap_euler", "matmul3", "matvec3")
-R = SimpleNamespace(**{name: jax.jit(getattr(rotations, name)) for name in _NAMES})
+R = SimpleNamespace(**{name: jax.jit(getattr(rotations, name)) for name in _NAMES},
+                    cross3=jax.jit(rotations.cross3, static_argnames="axis"))
 
 N_RANDOM = 200
 ATOL = 1e-12  # float64 conversions away from singular points: rounding only
@@ -170,6 +171,18 @@ def test_written_out_3x3_products_are_numpy_matmul(rng):
     v = rng.normal(size=(4, 3))
     np.testing.assert_allclose(R.matvec3(jnp.asarray(a), jnp.asarray(v)), (a @ v[..., None])[..., 0], atol=ATOL)
     np.testing.assert_allclose(R.matvec3(jnp.asarray(b[0]), jnp.asarray(v)), v @ b[0].T, atol=ATOL)  # one matrix, many vectors
+
+
+def test_written_out_cross_product_is_numpy_cross(rng):
+    """``cross3`` = NumPy's cross: batch dims broadcast (one vector against many), and over a
+    middle axis (``axis=1``, the generalized force's (24, 3, c) wrenches)."""
+    a, b = rng.normal(size=(3,)), rng.normal(size=(6, 3))
+    np.testing.assert_allclose(R.cross3(jnp.asarray(a), jnp.asarray(b)), np.cross(a, b), atol=ATOL)
+    np.testing.assert_allclose(R.cross3(jnp.asarray(b), jnp.asarray(a)), np.cross(b, a), atol=ATOL)
+    c, d = rng.normal(size=(5, 3, 1)), rng.normal(size=(5, 3, 4))
+    got = R.cross3(jnp.asarray(c), jnp.asarray(d), axis=1)
+    assert got.shape == (5, 3, 4)
+    np.testing.assert_allclose(got, np.cross(c, d, axis=1), atol=ATOL)
 
 
 def test_geodesic_angle_matches_scipy_magnitude(rng):

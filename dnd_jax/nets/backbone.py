@@ -54,6 +54,7 @@ from flax import struct
 
 from dnd_jax import constants as C
 from dnd_jax import ik
+from dnd_jax import rotations as rot
 from dnd_jax.body import N_BETAS
 from dnd_jax.nets.config import BackboneConfig
 
@@ -224,8 +225,8 @@ def _inverse3(K):
     """K⁻¹ of a 3×3 matrix by its adjugate (rows r_i: K⁻¹ = [r₁×r₂, r₂×r₀, r₀×r₁] / det), in
     elementwise ops: a batched LAPACK solve can hang on the CPU (``dnd_jax.linalg``).  → (3, 3)"""
     r0, r1, r2 = K[0], K[1], K[2]
-    adj = jnp.stack([jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)], axis=1)
-    return adj / jnp.dot(r0, jnp.cross(r1, r2))
+    adj = jnp.stack([rot.cross3(r1, r2), rot.cross3(r2, r0), rot.cross3(r0, r1)], axis=1)
+    return adj / jnp.dot(r0, rot.cross3(r1, r2))
 
 
 def backbone_to_motion(outputs: BackboneOutputs, box, intrinsics, depth_half_range_m: float):
