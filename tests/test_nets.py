@@ -115,9 +115,9 @@ def test_dynet_outputs_at_initialisation(dnd):
 
 
 def test_unrolled_gru_gives_the_same_outputs(dnd, monkeypatch):
-    """The GPU's setting (the GRU's 16 frames unrolled, ``dynet.RNN_UNROLL``) against flax's
-    plain scan on this CPU: the same parameters give the same outputs, to float32 rounding
-    (XLA fuses the unrolled steps differently)."""
+    """The GPU's setting (the GRU's 16 frames unrolled, ``dynet.RNN_UNROLL``) against the plain
+    scan on this CPU: the same parameters give the same outputs, to float32 rounding (XLA fuses
+    the unrolled steps differently)."""
     from dnd_jax.nets import dynet
 
     nets, (params, out), _ = dnd

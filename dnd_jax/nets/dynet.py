@@ -37,6 +37,7 @@ from flax import struct
 from dnd_jax import constants as C
 from dnd_jax import ik
 from dnd_jax import rotations as rot
+from dnd_jax.nets import gru
 from dnd_jax.nets.config import NetConfig
 
 ROT6D = slice(0, 2)  # the first two columns of a rotation matrix (Zhou et al., CVPR 2019)
@@ -153,10 +154,7 @@ class MotionTrunk(nn.Module):
         dt = jnp.dtype(cfg.dtype)
         x = encode_motion(q_kin.astype(dt), cfg)
         x = TemporalConv(cfg.conv_channels, cfg.conv_kernel, cfg.conv_depth)(x)
-        # The GRU's carry is created in its param dtype: keep it the compute dtype.
-        cell = lambda: nn.GRUCell(cfg.gru_hidden, dtype=dt, param_dtype=dt)  # noqa: E731
-        u = rnn_unroll(x.shape[-2])
-        return nn.Bidirectional(nn.RNN(cell(), unroll=u), nn.RNN(cell(), unroll=u))(x)
+        return gru.bidirectional(x, cfg.gru_hidden, dt, rnn_unroll(x.shape[-2]))
 
 
 def _unit(v):
