@@ -20,7 +20,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import cv2
 import jax
@@ -110,16 +110,36 @@ def _resolve_params(params, config, frontend: str = "backbone"):
     bundled checkpoint (``FRONTEND_CHECKPOINTS``) if that folder exists, else the default one."""
     if params is None:
         own = FRONTEND_CHECKPOINTS.get(frontend)
-        params, bundled_cfg = ckpt_lib.load(own) if own is not None and own.exists() else ckpt_lib.load_bundled()
+        folder = own if own is not None and own.exists() else ckpt_lib.BUNDLED
+        if not folder.exists():
+            ckpt_lib.load_bundled()  # raises with its message: none is bundled
+        params, bundled_cfg = _load_checkpoint(folder, _folder_stamp(folder))
         config = config or bundled_cfg
     if config is None:
         raise ValueError("config: expected the ModelConfig of params (dnd_jax.checkpoint.load returns it)")
-    # On the device once per call (checkpoints load as NumPy): a jitted call given NumPy
-    # arguments copies them to the device in every call, here 90 leaves per window. Device
-    # arrays are left alone (a device_put of the 90 leaves costs ≈ 1 ms on the H100 host).
+    # NumPy parameters (``checkpoint.load`` returns them) go to the device once per call, not
+    # once per window; device arrays are left alone, and the step packs them into one vector
+    # once per params object (``_Step``). NumPy ones are copied anew in every call: they can
+    # change in place between calls (``jax.device_put(params)`` once to skip the copy).
     if any(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(params)):
         params = jax.device_put(params)
     return params, config
+
+
+def _folder_stamp(folder: Path) -> tuple:
+    """The newest modification time and the count of the files under ``folder``: a checkpoint
+    saved again in the same place gets a new stamp, so it is loaded again."""
+    times = [f.stat().st_mtime_ns for f in folder.rglob("*")]
+    return max(times, default=0), len(times)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_checkpoint(folder: Path, stamp: tuple):
+    """(params on the device, config) of a checkpoint folder, loaded once per process and
+    ``stamp``: orbax reads the bundled checkpoint in ≈ 0.13 s (the 2-core CPU), which every
+    ``infer(video)`` call without params used to pay."""
+    params, cfg = ckpt_lib.load(folder)
+    return jax.device_put(params), cfg
 
 
 def make_crops(frames: np.ndarray, boxes3: np.ndarray, size: int) -> np.ndarray:
@@ -164,35 +184,95 @@ MOTION_OUTPUTS = {
 }
 
 
+class _Spec(NamedTuple):
+    """How a tuple of arrays is packed into one vector (hashable: a static argument of the jit)."""
+
+    treedef: Any
+    shapes: tuple   # per leaf
+    dtypes: tuple   # per leaf, as names
+
+    def unpack(self, flat):
+        """The vector → the leaves, each cast back to its dtype and reshaped, in their tree."""
+        sizes = [int(np.prod(s)) for s in self.shapes]
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        leaves = [flat[a:b].reshape(shape).astype(dt)
+                  for a, b, shape, dt in zip(offsets[:-1], offsets[1:], self.shapes, self.dtypes)]
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
+def _spec(tree) -> _Spec:
+    """The ``_Spec`` of a tree of arrays (NumPy or JAX: anything with a shape and a dtype)."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return _Spec(treedef, tuple(x.shape for x in leaves), tuple(x.dtype.name for x in leaves))
+
+
+@jax.jit
+def _concat_on_device(leaves):
+    """The leaves raveled into one vector of their common dtype (``_Spec.unpack`` undoes it)."""
+    return jnp.concatenate([jnp.ravel(x).astype(jnp.result_type(*leaves)) for x in leaves])
+
+
 class _Step(NamedTuple):
     """A config's compiled step on a chunk of windows (compiled once per chunk size).
 
-    ``tree(*args) → (state, WindowOutputs (n, win, ...))`` is only traced (inside ``packed``,
-    and by ``jax.eval_shape`` for the layout, from the same trace); ``packed(*args) → (state,
-    flat)`` is what runs: flat (N,) float32, the ``MOTION_OUTPUTS`` raveled in order."""
+    ``tree(params, state, *inputs) → (state, WindowOutputs (n, win, ...))`` is only traced
+    (inside ``packed``, and by ``jax.eval_shape`` for the layout); ``packed(flat_params,
+    params_spec, inputs_spec, state, flat_inputs) → (state, flat)`` is what runs: flat (N,)
+    float32, the ``MOTION_OUTPUTS`` raveled in order.
+
+    Why packed: on a GPU a compiled call's host cost grows with its count of argument arrays
+    (each is checked, held and given a usage event), and the model's 90 parameter leaves were
+    the bulk of it — ``shard_args`` 0.73 ms and the runtime's own share of ``Execute`` outside
+    the kernels 1.2–1.5 ms per call on the H100's host, ``infer``'s profile, benchmarks/NOTES.md
+    (2.7 µs per leaf on the 2-core CPU). So the parameters go in as one vector, packed on the
+    device once per params object (``params_cache``), and a call's host inputs (boxes, K, the
+    first-window flag; q_kin and β in the motion-only mode) as one float32 vector in one
+    transfer; the uint8 crops stay their own array."""
 
     tree: Callable
     packed: Callable
-    layouts: dict  # the layout per shapes and dtypes of the arguments after params
+    layouts: dict        # the layout per shapes and dtypes of the arguments after params
+    params_cache: list   # [(the params' leaves, flat, spec)], the last few params objects
 
-    def __call__(self, params, *args):
-        """→ (state, flat (N,) on the device, layout: [(name, shape)] of flat's pieces)."""
-        key = tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(args))
+    def _flat_params(self, params):
+        leaves = jax.tree_util.tree_leaves(params)
+        for cached, flat, spec in self.params_cache:
+            if len(cached) == len(leaves) and all(a is b for a, b in zip(cached, leaves)):
+                return flat, spec
+        flat, spec = _concat_on_device(leaves), _spec(params)
+        self.params_cache[:] = [(leaves, flat, spec)] + self.params_cache[:1]
+        return flat, spec
+
+    def __call__(self, params, state, *inputs):
+        """inputs: the call's host arrays (uint8 ones stay apart, the rest become one float32
+        vector) → (state, flat (N,) on the device, layout: [(name, shape)] of flat's pieces)."""
+        arrays = [np.asarray(x) for x in inputs]
+        key = tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves((state, arrays)))
         if key not in self.layouts:  # eval_shape costs ≈ 0.7 ms of host time a call (the CPU): once
-            out = jax.eval_shape(self.tree, params, *args)[1]  # the trace ``packed`` made: no retrace
+            out = jax.eval_shape(self.tree, params, state, *arrays)[1]
             self.layouts[key] = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
-        state, flat = self.packed(params, *args)
+        flat_params, params_spec = self._flat_params(params)
+        order = tuple(x.dtype == np.uint8 for x in arrays)
+        images = tuple(x for x, is_image in zip(arrays, order) if is_image)
+        rest = tuple(x for x, is_image in zip(arrays, order) if not is_image)
+        host = np.concatenate([np.ravel(x).astype(np.float32) for x in rest] + [np.zeros(0, np.float32)])
+        images, host = jax.device_put((images, host))  # one batched transfer
+        state, flat = self.packed(flat_params, params_spec, (order, _spec(rest)), state, images, host)
         return state, flat, self.layouts[key]
 
 
 def _make_step(fn) -> _Step:
+    """fn(params, state, *inputs) → (state, WindowOutputs) as a ``_Step``."""
     tree = jax.jit(fn)
 
-    def packed(*args):
-        state, out = tree(*args)
+    def packed(flat_params, params_spec, inputs_spec, state, images, host):
+        order, rest_spec = inputs_spec
+        images, rest = iter(images), iter(rest_spec.unpack(host))
+        inputs = [next(images) if is_image else next(rest) for is_image in order]
+        state, out = tree(params_spec.unpack(flat_params), state, *inputs)
         return state, jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()])
 
-    return _Step(tree, jax.jit(packed), {})
+    return _Step(tree, jax.jit(packed, static_argnums=(1, 2)), {}, [])
 
 
 def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:
@@ -208,7 +288,7 @@ def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:
 def _clip_step(cfg: model_lib.ModelConfig) -> _Step:
     """The step on a chunk of windows of crops for one config."""
 
-    def step(params, crops, boxes, K, state, first):
+    def step(params, state, crops, boxes, K, first):
         return model_lib.forward_clip(params, cfg, crops, boxes, K, state, first=first)
 
     return _make_step(step)
@@ -218,16 +298,10 @@ def _clip_step(cfg: model_lib.ModelConfig) -> _Step:
 def _clip_step_motion(cfg: model_lib.ModelConfig) -> _Step:
     """The same on a chunk of windows of q_kin (motion-only mode)."""
 
-    def step(params, q_kin, betas, state, first):
+    def step(params, state, q_kin, betas, first):
         return model_lib.forward_motion_clip(params, cfg, q_kin, betas, state, first=first)
 
     return _make_step(step)
-
-
-def _to_device(*arrays) -> tuple:
-    """A call's host (NumPy) arguments as device arrays, in one batched transfer issued before
-    the jitted step is called (rather than one transfer per NumPy argument inside the call)."""
-    return tuple(jax.device_put(arrays))
 
 
 @functools.lru_cache(maxsize=1)
@@ -252,7 +326,8 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
     """Video → ``Motion`` (``dnd_jax.motion``).
 
     video: uint8 (T, H, W, 3) RGB (numpy or JAX) or a path OpenCV can read. params: from
-    ``dnd_jax.checkpoint.load`` (with ``config``), or None for the bundled checkpoint. fps: the
+    ``dnd_jax.checkpoint.load`` (with ``config``; for many calls, ``jax.device_put`` them once),
+    or None for the bundled checkpoint (read once per process). fps: the
     video's rate (default: the file's, else 30). The rollout integrates at the model's rate
     ``config.rollout.fps``: a video at another rate is sampled at that rate first (nearest
     frames; the MediaPipe path runs the frontend on every frame and resamples its q_kin, slerp),
@@ -294,15 +369,12 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
 
     if frontend == "mediapipe":
         def run(w0, n, first, state):
-            q_w, betas_w, first_w = _to_device(_windows(q_kin_all, w0, n, win), np.tile(betas, (n, 1)), first)
-            return step(params, q_w, betas_w, state, first_w)
+            return step(params, state, _windows(q_kin_all, w0, n, win), np.tile(betas, (n, 1)), first)
     else:
         boxes32, K32 = boxes3.astype(np.float32), K.astype(np.float32)
 
         def run(w0, n, first, state):
-            crops_w, boxes_w, K_w, first_w = _to_device(_windows(crops_all, w0, n, win),
-                                                        _windows(boxes32, w0, n, win), K32, first)
-            return step(params, crops_w, boxes_w, K_w, state, first_w)
+            return step(params, state, _windows(crops_all, w0, n, win), _windows(boxes32, w0, n, win), K32, first)
     return _run_windows(run, T, win, valid, model_fps, progress)
 
 
@@ -365,6 +437,5 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     T = q_kin.shape[0]
 
     def run(w0, n, first, state):
-        q_w, betas_w, first_w = _to_device(_windows(q_kin, w0, n, win), np.tile(betas, (n, 1)), first)
-        return step(params, q_w, betas_w, state, first_w)
+        return step(params, state, _windows(q_kin, w0, n, win), np.tile(betas, (n, 1)), first)
     return _run_windows(run, T, win, np.ones(T, bool), model_fps, progress)

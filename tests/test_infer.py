@@ -141,7 +141,7 @@ def test_motion_is_the_steps_outputs_fetched_as_one_vector():
         m = dnd_jax.infer_motion(q, betas, _params(), fps=30.0, config=CFG)
         step = _clip_step_motion(CFG)
         state = model_lib.blank_state()
-        _, out = step.tree(_params(), q.reshape(2, win, -1), np.tile(betas, (2, 1)), state, np.asarray(True))
+        _, out = step.tree(_params(), state, q.reshape(2, win, -1), np.tile(betas, (2, 1)), np.asarray(True))
     frames = lambda x: np.asarray(x).reshape((2 * win,) + x.shape[2:])  # noqa: E731
     ro = out.rollout
     expect = {"q": ro.q, "trans_world": ro.q_trans, "R_cam": ro.R_cam, "joints_cam": ro.joints_cam,
@@ -222,3 +222,59 @@ def test_every_ablation_and_rollout_config_runs_one_window(part, changes):
     with jax.enable_x64(False):
         m = dnd_jax.infer_motion(gt["q_cam"][:16], gt["betas"], _params(cfg), fps=30.0, config=cfg)
     assert np.all(np.isfinite(m.q))
+
+
+def test_packed_arguments_round_trip_exactly():
+    """The step's packing (``_Spec``): leaves of several dtypes raveled into one vector of their
+    common dtype and back — every value and dtype restored exactly (float32 parameters, a bool
+    flag, small integers; float64 ones where x64 is on)."""
+    with jax.enable_x64(True):
+        tree = {"w": np.arange(12, dtype=np.float32).reshape(3, 4) / 7, "first": np.asarray(True),
+                "n": np.asarray([3, -2], np.int32), "x": np.asarray([[1 / 3]], np.float64)}
+        spec = infer_mod._spec(tree)
+        flat = infer_mod._concat_on_device(jax.tree_util.tree_leaves(tree))
+        assert flat.shape == (12 + 1 + 2 + 1,) and flat.dtype == jnp.float64
+        back = jax.jit(spec.unpack)(flat)
+    for name, x in tree.items():
+        assert back[name].shape == x.shape and back[name].dtype == x.dtype, name
+        np.testing.assert_array_equal(np.asarray(back[name]), x, err_msg=name)
+
+
+def test_params_are_packed_once_per_params_object(monkeypatch):
+    """A second call with the same parameters reuses their packed vector; other parameter
+    objects (here equal values in new arrays) are packed again, and give the same motion."""
+    gt = np.load(SAMPLE / "walk_sample_gt.npz")
+    q, betas = gt["q_cam"][:CFG.window].astype(np.float32), gt["betas"].astype(np.float32)
+    packed = []
+    concat = infer_mod._concat_on_device
+    monkeypatch.setattr(infer_mod, "_concat_on_device", lambda leaves: packed.append(1) or concat(leaves))
+    with jax.enable_x64(False):
+        params = jax.tree_util.tree_map(jnp.copy, _params())  # new arrays: _params is cached
+        a = dnd_jax.infer_motion(q, betas, params, config=CFG)
+        b = dnd_jax.infer_motion(q, betas, params, config=CFG)
+        assert len(packed) == 1
+        c = dnd_jax.infer_motion(q, betas, jax.tree_util.tree_map(jnp.copy, params), config=CFG)
+        assert len(packed) == 2
+    for m in (b, c):
+        np.testing.assert_array_equal(m.q, a.q)
+
+
+def test_a_checkpoint_is_read_once_until_it_is_saved_again(tmp_path, monkeypatch):
+    """``infer`` without params reads the checkpoint from disk once per process (as device
+    arrays), and again after it is saved anew in the same folder."""
+    from dnd_jax import checkpoint
+
+    params, cfg = checkpoint.load_bundled()
+    own = tmp_path / "mediapipe"
+    checkpoint.save(own, params, cfg)
+    monkeypatch.setitem(infer_mod.FRONTEND_CHECKPOINTS, "mediapipe", own)
+    reads = []
+    load = checkpoint.load
+    monkeypatch.setattr(checkpoint, "load", lambda path: reads.append(path) or load(path))
+    first = infer_mod._resolve_params(None, None, "mediapipe")
+    second = infer_mod._resolve_params(None, None, "mediapipe")
+    assert len(reads) == 1 and second[0] is first[0]
+    assert all(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(first[0]))
+    checkpoint.save(own, params, cfg.replace(window=cfg.window // 2))
+    third = infer_mod._resolve_params(None, None, "mediapipe")
+    assert len(reads) == 2 and third[1].window == cfg.window // 2
