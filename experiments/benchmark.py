@@ -53,7 +53,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-grad", action="store_true", help="skip fwd+bwd of the rollout")
     p.add_argument("--no-model-grad", action="store_true", help="skip fwd+bwd of the whole model window")
     p.add_argument("--no-variants", action="store_true", help="skip the batch-1 rollout's same-run variants "
-                   "(each speed setting undone, each opt-in kernel): the default program only")
+                   "(each speed setting undone, each opt-in kernel) and the window's opt-ins: the default "
+                   "programs only")
+    p.add_argument("--window-opt-ins", type=_names, default=None,
+                   help=f"which of the window's opt-ins to time (default all: {','.join(timing.WINDOW_OPT_INS)}; '' none)")
     p.add_argument("--no-breakdown", action="store_true", help="skip the timing of one step's parts")
     p.add_argument("--train-batch", type=int, default=None,
                    help=f"windows per step of the training-step figure ({d.train_batch}; 0 skips it)")
@@ -73,7 +76,8 @@ def bench_config(args: argparse.Namespace) -> timing.BenchConfig:
                                      model_batch_sizes=args.model_batch_sizes,
                                      max_call_s=args.max_call_s, repeats=args.repeats,
                                      budget_s=args.budget_s, peers=args.peers,
-                                     train_batch=args.train_batch).items() if v is not None}
+                                     train_batch=args.train_batch,
+                                     window_opt_ins=args.window_opt_ins).items() if v is not None}
     if args.no_model:
         changes["model"] = False
     if args.no_rollout:

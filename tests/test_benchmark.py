@@ -85,8 +85,8 @@ def test_json_has_every_figure(result):
     assert "train step" in table and "per step of 2 windows" in table and "with the cholesky route" in table
     assert f"fwd+bwd, remat {flipped}" in table and f"with remat {flipped}:" in table
     assert table.count("interleaved:") >= 2
-    if "skipped" not in model["forward_window"]:  # Horn's Kabsch and the IK joint by joint, timed beside
-        for name in ("horn_kabsch", "ik_by_joint"):
+    if "skipped" not in model["forward_window"]:  # Horn's Kabsch, the IK joint by joint, flax's GRU
+        for name in ("horn_kabsch", "ik_by_joint", "flax_gru", "gpu_unroll_16"):
             fig = model["forward_window"]["batch1_opt_in"][name]
             assert "median_ms" in fig and fig["interleaved"]["n"] >= 2, name
             assert f"with {name}" in table
@@ -334,6 +334,8 @@ def test_bad_config_raises():
         timing.BenchConfig(batch_sizes=(0,))
     with pytest.raises(ValueError, match="train_batch"):
         timing.BenchConfig(train_batch=-1)
+    with pytest.raises(ValueError, match="window_opt_ins"):
+        timing.BenchConfig(window_opt_ins=("flax_gru", "cudnn_gru"))
     with pytest.raises(ValueError, match="T: expected at most"):
         timing.sample_train_batch(2, 10_000)
     with pytest.raises(ValueError, match="contact_mode"):
@@ -369,6 +371,14 @@ def test_sections_can_be_left_out():
     table = timing.format_table(res)
     assert "rollout and peers: not requested" in table and "not requested (model=False)" in table
     json.dumps(res)
+
+
+def test_window_opt_ins_are_chosen_on_the_command_line():
+    """``--window-opt-ins``: all by default, a subset by name, none with ''."""
+    pick = lambda *a: benchmark.bench_config(benchmark.parse_args(list(a))).window_opt_ins  # noqa: E731
+    assert pick() is None and set(timing.WINDOW_OPT_INS) >= {"flax_gru", "gpu_unroll_16"}
+    assert pick("--window-opt-ins", "flax_gru,gpu_unroll_16") == ("flax_gru", "gpu_unroll_16")
+    assert pick("--window-opt-ins", "") == ()
 
 
 def test_a_table_without_the_rollout_keeps_its_profiles():

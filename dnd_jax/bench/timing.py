@@ -32,8 +32,8 @@ Method
   batched rollout, the model window and ``infer`` are called three more times under JAX's
   profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
 - **Same-run A/Bs on a GPU**: the kernels "auto" leaves off (Eq. 9's other Pallas kernels; on
-  every backend the window's ``WINDOW_OPT_INS``: the Horn Kabsch, the IK joint by joint) are
-  timed at batch 1 beside the default, and the batched rows again with the
+  every backend the window's ``WINDOW_OPT_INS``: the Horn Kabsch, the IK joint by joint, flax's
+  GRU modules) are timed at batch 1 beside the default, and the batched rows again with the
   batch's solve route flipped (the dense Cholesky or the block factorisation over the tree:
   ``linalg.CPU_BATCHED_TREE`` on the CPU, ``linalg.LARGE_BATCH_ROUTE`` over
   ``linalg.KERNEL_MAX_BATCH`` on a GPU), so each default is decided on one machine in one
@@ -56,6 +56,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import importlib
 import os
 import platform
 import statistics
@@ -104,8 +105,10 @@ class BenchConfig:
     rollout: bool = True              # time the rollout, its parts and the peers (False: the model only)
     breakdown: bool = True            # time one step's parts apart (dynamics quantities, the QP)
     variants: bool = True             # time batch 1 again with each speed setting undone and with
-                                      # each opt-in kernel (False: the default program only, for
-                                      # short device runs)
+                                      # each opt-in kernel, and the window with each of its
+                                      # opt-ins (False: the default programs only, for short
+                                      # device runs)
+    window_opt_ins: tuple | None = None  # which of WINDOW_OPT_INS to time (with variants); None: all
     model_grad: bool = True           # fwd+bwd of the whole model window (its compile is the slowest)
     grad: bool = True                 # fwd+bwd of the rollout (batch 1 and grad_batch_sizes)
     model_batch_sizes: tuple = (1, 8, 64, 256)  # windows per call for the networks and the whole model
@@ -135,6 +138,9 @@ class BenchConfig:
                              f"cannot reproduce Gumbel draws), got {self.contact_mode!r}")
         if not isinstance(self.train_batch, int) or self.train_batch < 0:
             raise ValueError(f"train_batch: expected an int ≥ 0 (0 skips the training step), got {self.train_batch!r}")
+        if self.window_opt_ins is not None and set(self.window_opt_ins) - set(WINDOW_OPT_INS):
+            raise ValueError(f"window_opt_ins: expected names from {tuple(WINDOW_OPT_INS)}, got "
+                             f"{sorted(set(self.window_opt_ins) - set(WINDOW_OPT_INS))}")
         if self.min_repeats < 1 or self.repeats < self.min_repeats:
             raise ValueError(f"repeats, min_repeats: expected repeats ≥ min_repeats ≥ 1, got "
                              f"{self.repeats}, {self.min_repeats}")
@@ -1086,26 +1092,29 @@ INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T fr
 
 
 # The window's same-run A/Bs of ``dnd_jax.ik``'s settings: name → (setting, the other value)
-WINDOW_OPT_INS = {
-    "horn_kabsch": ("KABSCH_METHOD", "horn"),  # Kabsch by Horn's form (no cuSOLVER call on a GPU)
-    "ik_by_joint": ("SOLVE_ORDER", "joints"),  # the IK one joint at a time (the default: by levels)
+WINDOW_OPT_INS = {  # name: (module, its setting, the flipped value)
+    "horn_kabsch": ("dnd_jax.ik", "KABSCH_METHOD", "horn"),  # Kabsch by Horn's form (no cuSOLVER call)
+    "ik_by_joint": ("dnd_jax.ik", "SOLVE_ORDER", "joints"),  # the IK one joint at a time (default: levels)
+    "flax_gru": ("dnd_jax.nets.gru", "IMPL", "flax"),        # flax's GRU modules (default: gates fused)
+    # The rollout's scan in one trip on a GPU (default: 4 frames per trip); the CPU runs its own
+    # unroll (1) either way, so there this is the default's program timed twice.
+    "gpu_unroll_16": ("dnd_jax.rollout", "GPU_UNROLL", 16),
 }
 
 
 def _window_with(name: str, window: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
                  ) -> dict:
-    """The window at batch 1 with ``WINDOW_OPT_INS[name]``'s ``ik`` setting flipped, compiled and
-    timed beside the default (``_measure_opt_in``'s figures, or its error; ``default``: the
-    default's compiled window, for the interleaved A/B)."""
-    from dnd_jax import ik
-
-    attr, value = WINDOW_OPT_INS[name]
-    before = getattr(ik, attr)
-    setattr(ik, attr, value)
+    """The window at batch 1 with ``WINDOW_OPT_INS[name]``'s setting flipped, compiled and timed
+    beside the default (``_measure_opt_in``'s figures, or its error; ``default``: the default's
+    compiled window, for the interleaved A/B)."""
+    module_name, attr, value = WINDOW_OPT_INS[name]
+    module = importlib.import_module(module_name)
+    before = getattr(module, attr)
+    setattr(module, attr, value)
     try:  # a new function object: jit must trace it afresh with the setting on
         return _measure_opt_in(lambda *a: window(*a), args, bcfg, default)
     finally:
-        setattr(ik, attr, before)
+        setattr(module, attr, before)
 
 
 def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda fw: None) -> tuple[dict, dict]:
@@ -1135,7 +1144,9 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         crops = jnp.asarray(rng.integers(0, 256, size=(T, S, S, 3)), jnp.uint8)
         boxes = jnp.asarray(np.tile([W / 2, H / 2, 0.8 * H], (T, 1)), dtype)  # (c_x, c_y, b) px
         K = jnp.asarray([[H, 0, W / 2], [0, H, H / 2], [0, 0, 1]], dtype)
-        state = M.blank_state(dtype)
+        # On the device, as ``infer`` keeps its carried state: host arrays would be 5 transfers
+        # per call (≈ 0.5 ms of the window's host time on the H100's host, its profile).
+        state = jax.device_put(M.blank_state(dtype))
         first = jnp.asarray(True)
 
         def window(p, c, b_, st):
@@ -1146,8 +1157,9 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
             fwd1["profile"] = prof.profile_calls(lambda: _block(exe(params, crops, boxes, state)))
         fw["batch1"] = {"fwd": fwd1}
         save(fw)
-        fw["batch1_opt_in"] = {name: _window_with(name, window, (params, crops, boxes, state), bcfg, exe)
-                               for name in WINDOW_OPT_INS}
+        if bcfg.variants:
+            fw["batch1_opt_in"] = {name: _window_with(name, window, (params, crops, boxes, state), bcfg, exe)
+                                   for name in (WINDOW_OPT_INS if bcfg.window_opt_ins is None else bcfg.window_opt_ins)}
         if bcfg.model_grad:
             def train_loss(p, c, b_, st, k):
                 _, o = M.forward_window(p, mcfg, c, b_, K, st, k, train=True, first=first, dtype=dtype)
