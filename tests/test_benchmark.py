@@ -85,8 +85,9 @@ def test_json_has_every_figure(result):
     assert "train step" in table and "per step of 2 windows" in table and "with the cholesky route" in table
     assert f"fwd+bwd, remat {flipped}" in table and f"with remat {flipped}:" in table
     assert table.count("interleaved:") >= 2
-    if "skipped" not in model["forward_window"]:  # Horn's Kabsch, the IK joint by joint, flax's GRU
-        for name in ("horn_kabsch", "ik_by_joint", "flax_gru", "gpu_unroll_16"):
+    if "skipped" not in model["forward_window"]:  # every window opt-in, XLA's options among them
+        for name in ("horn_kabsch", "ik_by_joint", "flax_gru", "gpu_unroll_16", "no_cuda_graphs",
+                     "cuda_graphs_fusions_only", "cuda_graph_min_100"):
             fig = model["forward_window"]["batch1_opt_in"][name]
             assert "median_ms" in fig and fig["interleaved"]["n"] >= 2, name
             assert f"with {name}" in table
@@ -255,6 +256,22 @@ def test_a_failing_opt_in_kernel_is_recorded_not_raised():
     fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, default)
     ab = fig["interleaved"]
     assert ab["n"] == 3 and ab["default_ms"] > 0 and ab["flipped_ms"] > 0
+
+
+def test_an_opt_ins_xla_options_are_its_compiles():
+    """A window opt-in of XLA options compiles with them (``Lowered.compile``): an option XLA
+    has no name for, or a value of the wrong type, fails that opt-in, recorded; the GPU's
+    command-buffer options compile on any backend (the CPU ignores them)."""
+    bcfg = timing.BenchConfig(repeats=3, min_repeats=3, warmup=1)
+    x = (jnp.ones(3),)
+    fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, compiler_options={"xla_no_such_option": 1})
+    assert "No such compile option" in fig["error"]
+    fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, compiler_options={"xla_gpu_graph_min_graph_size": "a"})
+    assert "not a valid int32" in fig["error"]
+    for name, opt in timing.WINDOW_OPT_INS.items():
+        if isinstance(opt, timing.XLAOptions):
+            fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, compiler_options=opt.options)
+            assert "error" not in fig and fig["median_ms"] > 0, name
 
 
 def test_backend_settings_name_their_same_run_baselines():

@@ -33,14 +33,14 @@ Method
   profiler, and the trace's summary (``dnd_jax.bench.profile``) goes into their figure.
 - **Same-run A/Bs on a GPU**: the kernels "auto" leaves off (Eq. 9's other Pallas kernels; on
   every backend the window's ``WINDOW_OPT_INS``: the Horn Kabsch, the IK joint by joint, flax's
-  GRU modules) are timed at batch 1 beside the default, and the batched rows again with the
-  batch's solve route flipped (the dense Cholesky or the block factorisation over the tree:
-  ``linalg.CPU_BATCHED_TREE`` on the CPU, ``linalg.LARGE_BATCH_ROUTE`` over
-  ``linalg.KERNEL_MAX_BATCH`` on a GPU), so each default is decided on one machine in one
-  process; a kernel that fails is recorded, not raised. On every backend the fwd+bwd rows
-  (batch 1 and the largest batch) and the training step are timed again with
-  ``RolloutConfig.remat`` flipped (the dynamics quantities recomputed in the backward pass, or
-  kept), the A/B that decides its "auto".
+  GRU modules, the scan in one trip, XLA's CUDA graphs off or fewer) are timed at batch 1 beside
+  the default, and the batched rows again with the batch's solve route flipped (the dense
+  Cholesky or the block factorisation over the tree: ``linalg.CPU_BATCHED_TREE`` on the CPU,
+  ``linalg.LARGE_BATCH_ROUTE`` over ``linalg.KERNEL_MAX_BATCH`` on a GPU), so each default is
+  decided on one machine in one process; a kernel that fails is recorded, not raised. On every
+  backend the fwd+bwd rows (batch 1 and the largest batch) and the training step are timed again
+  with ``RolloutConfig.remat`` flipped (the dynamics quantities recomputed in the backward pass,
+  or kept), the A/B that decides its "auto".
 - **Interleaved A/Bs** (``time_interleaved``): each of those flipped figures is timed on its own
   like every other (``measure``), and then again in alternation with the default's compiled
   program on the same inputs (A B, B A, …; ``"interleaved"``: both medians and their ratio).
@@ -63,7 +63,7 @@ import statistics
 import time
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -394,12 +394,14 @@ def _is_oom(err: Exception) -> bool:
     return "RESOURCE_EXHAUSTED" in s or "Out of memory" in s or "out of memory" in s
 
 
-def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = None) -> tuple[dict, Callable]:
-    """Trace, compile and time ``jit(fn)(*args)`` (module docstring).  → (figures, compiled)."""
+def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = None,
+            compiler_options: dict | None = None) -> tuple[dict, Callable]:
+    """Trace, compile and time ``jit(fn)(*args)`` (module docstring); ``compiler_options``: XLA's
+    options for this compile only (``Lowered.compile``).  → (figures, compiled)."""
     t0 = time.perf_counter()
     lowered = jax.jit(fn).lower(*args)
     t1 = time.perf_counter()
-    compiled = lowered.compile()
+    compiled = lowered.compile(compiler_options) if compiler_options else lowered.compile()
     t2 = time.perf_counter()
     timing = time_calls(lambda: _block(compiled(*args)), repeats=repeats or bcfg.repeats,
                         min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s, warmup=bcfg.warmup)
@@ -529,16 +531,16 @@ def _error_text(e: Exception) -> str:
     return f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
 
 
-def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
-                             ) -> tuple[dict, Callable | None]:
+def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None,
+                             compiler_options: dict | None = None) -> tuple[dict, Callable | None]:
     """``measure``'s figures and executable for an opt-in kernel, or ``({"error": …}, None)``
     where it fails to compile or run (an experimental kernel must not cost the rest of the run)
     or its motion is not finite (then its figures are dropped). ``default``: the compiled
     program it is the alternative to, on the same ``args``; the figures then also hold their
     A/B timed in alternation (``"interleaved"``: ``interleaved_ab``), the one to read where the
-    machine drifts."""
+    machine drifts. ``compiler_options``: ``measure``'s."""
     try:
-        fig, compiled = measure(fn, args, bcfg)
+        fig, compiled = measure(fn, args, bcfg, compiler_options=compiler_options)
         finite = _finite(compiled(*args))
     except Exception as e:  # noqa: BLE001 — recorded, not hidden
         return {"error": _error_text(e)}, None
@@ -564,9 +566,10 @@ def _measure_opt_in_batch(fn: Callable, args: tuple, b: int, bcfg: BenchConfig, 
     return fig, compiled
 
 
-def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None) -> dict:
+def _measure_opt_in(fn: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None,
+                    compiler_options: dict | None = None) -> dict:
     """``_measure_opt_in_compiled``'s figures (or its error)."""
-    return _measure_opt_in_compiled(fn, args, bcfg, default)[0]
+    return _measure_opt_in_compiled(fn, args, bcfg, default, compiler_options)[0]
 
 
 def _opt_in_settings(cfg: R.RolloutConfig, dtype=jnp.float32) -> dict:
@@ -1091,22 +1094,39 @@ def _stage(fn, loss, params, x1, bcfg: BenchConfig, make_x) -> dict:
 INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T frames
 
 
-# The window's same-run A/Bs of ``dnd_jax.ik``'s settings: name → (setting, the other value)
-WINDOW_OPT_INS = {  # name: (module, its setting, the flipped value)
+class XLAOptions(NamedTuple):
+    """A window opt-in that is XLA's options for the window's compile, not a module setting."""
+
+    options: dict
+
+
+# The window's same-run A/Bs: name → (module, its setting, the flipped value) or XLAOptions.
+WINDOW_OPT_INS = {
     "horn_kabsch": ("dnd_jax.ik", "KABSCH_METHOD", "horn"),  # Kabsch by Horn's form (no cuSOLVER call)
     "ik_by_joint": ("dnd_jax.ik", "SOLVE_ORDER", "joints"),  # the IK one joint at a time (default: levels)
     "flax_gru": ("dnd_jax.nets.gru", "IMPL", "flax"),        # flax's GRU modules (default: gates fused)
     # The rollout's scan in one trip on a GPU (default: 4 frames per trip); the CPU runs its own
     # unroll (1) either way, so there this is the default's program timed twice.
     "gpu_unroll_16": ("dnd_jax.rollout", "GPU_UNROLL", 16),
+    # XLA's command buffers: on a GPU the batch-1 window is host-bound by its launches, ≈ 13
+    # CUDA-graph launches per call at 0.24–0.49 ms each, the first trip of the scan's ≈ 0.9 ms
+    # (benchmarks/NOTES.md, item 1). Off: every kernel launched by itself; FUSION: only
+    # fusions in graphs (cuBLAS, cuDNN and the custom calls launched by themselves); a minimum
+    # of 100 kernels per graph: the short graphs between library calls launched kernel by
+    # kernel. GPU options: on the CPU each is the default's program timed twice.
+    "no_cuda_graphs": XLAOptions({"xla_gpu_enable_command_buffer": ""}),
+    "cuda_graphs_fusions_only": XLAOptions({"xla_gpu_enable_command_buffer": "FUSION"}),
+    "cuda_graph_min_100": XLAOptions({"xla_gpu_graph_min_graph_size": 100}),
 }
 
 
 def _window_with(name: str, window: Callable, args: tuple, bcfg: BenchConfig, default: Callable | None = None
                  ) -> dict:
-    """The window at batch 1 with ``WINDOW_OPT_INS[name]``'s setting flipped, compiled and timed
-    beside the default (``_measure_opt_in``'s figures, or its error; ``default``: the default's
-    compiled window, for the interleaved A/B)."""
+    """The window at batch 1 with ``WINDOW_OPT_INS[name]``'s setting flipped (or compiled with
+    its XLA options), compiled and timed beside the default (``_measure_opt_in``'s figures, or
+    its error; ``default``: the default's compiled window, for the interleaved A/B)."""
+    if isinstance(WINDOW_OPT_INS[name], XLAOptions):
+        return _measure_opt_in(window, args, bcfg, default, WINDOW_OPT_INS[name].options)
     module_name, attr, value = WINDOW_OPT_INS[name]
     module = importlib.import_module(module_name)
     before = getattr(module, attr)
