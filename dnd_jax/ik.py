@@ -312,7 +312,7 @@ def _solve_by_levels(joints, rest_dir, twist):
         if n_single:
             s = np.asarray(level[:n_single])
             c = np.asarray([CHILDREN[i][0] for i in s])
-            G_s = G_par if n_single == n else G_par[:n_single]
+            G_s = G_par[:n_single]
             target = _unit(rot.matvec3(jnp.swapaxes(G_s, -1, -2), joints[c] - joints[s]))  # G_paᵀ (J_c − J_i)
             parts.append(rot.matmul3(swing_rotation(rest_dir[c], target), twist[s - 1]))
         for k in range(n_single, n):  # Procrustes over all child bones (pelvis, spine3)

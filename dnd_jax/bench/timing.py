@@ -401,7 +401,7 @@ def measure(fn: Callable, args: tuple, bcfg: BenchConfig, repeats: int | None = 
     t0 = time.perf_counter()
     lowered = jax.jit(fn).lower(*args)
     t1 = time.perf_counter()
-    compiled = lowered.compile(compiler_options) if compiler_options else lowered.compile()
+    compiled = lowered.compile(compiler_options)  # None: XLA's defaults
     t2 = time.perf_counter()
     timing = time_calls(lambda: _block(compiled(*args)), repeats=repeats or bcfg.repeats,
                         min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s, warmup=bcfg.warmup)
