@@ -200,7 +200,24 @@ def sample_forward(params, cfg: model_lib.ModelConfig, tc: TrainConfig, gt: dict
 def make_optimizer(tc: TrainConfig, total_steps: int):
     bounds = {int(f * total_steps): 0.1 for f in tc.lr_drops if 0 < int(f * total_steps) < total_steps}
     sched = optax.piecewise_constant_schedule(tc.lr, bounds)
-    return optax.chain(optax.clip_by_global_norm(tc.grad_clip), optax.adam(sched))
+    # On one vector of all parameters (optax.flatten): the clip, Adam and the skip of
+    # ``finite_update`` are then a few kernels instead of a few per parameter leaf (≈ 90), and on
+    # the CPU each kernel is compiled apart (benchmarks/NOTES.md: the training step's compile).
+    # The state is that vector's: a checkpoint of a tree-shaped state does not restore into it.
+    return optax.flatten(optax.chain(optax.clip_by_global_norm(tc.grad_clip), optax.adam(sched)))
+
+
+def finite_update(opt, grads, opt_state, params):
+    """One step of ``opt``, skipped (params and state kept) if any entry of ``grads`` is not
+    finite: a rollout that blew up must not poison the parameters. → (params, opt_state,
+    finite). (Not ``optax.apply_if_finite``: after its ``max_consecutive_errors`` it lets a
+    non-finite update through.) The check runs on the leaves raveled in ``optax.flatten``'s
+    order, the same concatenation as the optimiser's, which XLA computes once."""
+    finite = jnp.all(jnp.isfinite(jnp.concatenate([jnp.ravel(g) for g in jax.tree_util.tree_leaves(grads)])))
+    updates, new_opt = opt.update(grads, opt_state, params)
+    keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+    return (jax.tree_util.tree_map(keep, optax.apply_updates(params, updates), params),
+            jax.tree_util.tree_map(keep, new_opt, opt_state), finite)
 
 
 def make_mesh() -> Mesh:
@@ -217,12 +234,7 @@ def make_train_step(cfg: model_lib.ModelConfig, tc: TrainConfig, opt):
 
     def step(params, opt_state, batch, key):
         (loss, terms), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, batch, key)
-        finite = jnp.all(jnp.asarray([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
-        updates, new_opt = opt.update(grads, opt_state, params)
-        new_params = optax.apply_updates(params, updates)
-        # A non-finite gradient (a rollout that blew up) skips the update instead of poisoning params.
-        params = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new_params, params)
-        opt_state = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new_opt, opt_state)
+        params, opt_state, finite = finite_update(opt, grads, opt_state, params)
         return params, opt_state, loss, terms | {"finite": finite.astype(loss.dtype)}
 
     return jax.jit(step, donate_argnums=(0, 1))

@@ -41,7 +41,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from dnd_jax import constants as C
@@ -187,11 +186,7 @@ def make_train_step(cfg: model_lib.ModelConfig, tc, opt, augment_on: bool = True
 
     def step(params, opt_state, frames, key):
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params["backbone"], frames, key)
-        finite = jnp.all(jnp.asarray([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
-        updates, new_opt = opt.update(grads, opt_state, params["backbone"])
-        new_b = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b),
-                                       optax.apply_updates(params["backbone"], updates), params["backbone"])
-        opt_state = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new_opt, opt_state)
+        new_b, opt_state, finite = train_lib.finite_update(opt, grads, opt_state, params["backbone"])
         return dict(params) | {"backbone": new_b}, opt_state, loss, terms | {"finite": finite.astype(loss.dtype)}
 
     return jax.jit(step, donate_argnums=(0, 1))

@@ -124,3 +124,55 @@ def test_train_config_rejects_unknown_stage_and_noise():
         train_lib.TrainConfig(noise="gaussian")
     with pytest.raises(ValueError, match="stage"):
         train_lib.TrainConfig(stage="joint")
+
+
+# ---------------------------------------------------------------------------------------------
+# The optimiser step (train.make_optimizer on one flat vector, train.finite_update)
+
+def _leafy_params_and_grads(seed=0):
+    rng = np.random.default_rng(seed)
+    shapes = {"a": {"w": (3, 4), "b": (4,)}, "c": (2, 2, 5), "d": ()}
+    draw = lambda: jax.tree_util.tree_map(lambda s: rng.normal(size=s).astype(np.float32), shapes,  # noqa: E731
+                                          is_leaf=lambda x: isinstance(x, tuple))
+    return draw(), [draw() for _ in range(3)]
+
+
+def test_flat_optimizer_takes_optaxs_per_leaf_steps():
+    """Three steps of make_optimizer (clip + Adam on one flat vector) through finite_update move
+    each parameter as optax's own chain applied leaf by leaf does (float32 sums: 1e-6)."""
+    tc = train_lib.TrainConfig(grad_clip=0.5)  # the clip is active: |g| ≈ 5 here
+    params, grads = _leafy_params_and_grads()
+    flat_opt = train_lib.make_optimizer(tc, total_steps=100)
+    leafwise = optax.chain(optax.clip_by_global_norm(tc.grad_clip), optax.adam(tc.lr))
+    p1, s1 = params, flat_opt.init(params)
+    p2, s2 = params, leafwise.init(params)
+    for g in grads:
+        p1, s1, finite = train_lib.finite_update(flat_opt, g, s1, p1)
+        assert bool(finite)
+        u, s2 = leafwise.update(g, s2, p2)
+        p2 = optax.apply_updates(p2, u)
+    assert jax.tree_util.tree_structure(p1) == jax.tree_util.tree_structure(params)
+    for a, b, p0 in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2), jax.tree_util.tree_leaves(params)):
+        assert a.shape == p0.shape and a.dtype == p0.dtype
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+        assert np.abs(np.asarray(a) - p0).max() > 1e-4  # they did move
+
+
+def test_a_non_finite_gradient_skips_the_step():
+    """One NaN or inf entry anywhere: params and optimiser state come back unchanged, finite is
+    False; the next finite gradient then steps as if the bad one never came."""
+    tc = train_lib.TrainConfig()
+    params, (g0, g1, _) = _leafy_params_and_grads(1)
+    opt = train_lib.make_optimizer(tc, total_steps=100)
+    state = opt.init(params)
+    for bad_value in (np.nan, np.inf):
+        bad = jax.tree_util.tree_map(np.copy, g0)
+        bad["a"]["w"][2, 1] = bad_value
+        p, s, finite = train_lib.finite_update(opt, bad, state, params)
+        assert not bool(finite)
+        for x, y in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((params, state))):
+            np.testing.assert_array_equal(x, y)
+    after_bad = train_lib.finite_update(opt, g1, s, p)[0]
+    clean = train_lib.finite_update(opt, g1, state, params)[0]
+    for x, y in zip(jax.tree_util.tree_leaves(after_bad), jax.tree_util.tree_leaves(clean)):
+        np.testing.assert_array_equal(x, y)
