@@ -217,7 +217,7 @@ class _Step(NamedTuple):
 
     ``tree(params, state, *inputs) → (state, WindowOutputs (n, win, ...))`` is only traced
     (inside ``packed``, and by ``jax.eval_shape`` for the layout); ``packed(flat_params,
-    params_spec, inputs_spec, state, flat_inputs) → (state, flat)`` is what runs: flat (N,)
+    params_spec, inputs_spec, state, buf) → (state, flat)`` is what runs: flat (N,)
     float32, the ``MOTION_OUTPUTS`` raveled in order.
 
     Why packed: on a GPU a compiled call's host cost grows with its count of argument arrays
@@ -225,9 +225,11 @@ class _Step(NamedTuple):
     the bulk of it — ``shard_args`` 0.73 ms and the runtime's own share of ``Execute`` outside
     the kernels 1.2–1.5 ms per call on the H100's host, ``infer``'s profile, benchmarks/NOTES.md
     (2.7 µs per leaf on the 2-core CPU). So the parameters go in as one vector, packed on the
-    device once per params object (``params_cache``), and a call's host inputs (boxes, K, the
-    first-window flag; q_kin and β in the motion-only mode) as one float32 vector in one
-    transfer; the uint8 crops stay their own array."""
+    device once per params object (``params_cache``), and a call's host inputs as one uint8
+    buffer in one transfer: the uint8 crops raveled, then the bytes of the float inputs (boxes,
+    K, the first-window flag; q_kin and β in the motion-only mode) as one float32 vector
+    (``_pack_inputs``; the crops' 4-D array cost 0.2 ms more to put than the same bytes flat,
+    the H100's host, benchmarks/NOTES.md)."""
 
     tree: Callable
     packed: Callable
@@ -252,24 +254,40 @@ class _Step(NamedTuple):
             out = jax.eval_shape(self.tree, params, state, *arrays)[1]
             self.layouts[key] = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
         flat_params, params_spec = self._flat_params(params)
-        order = tuple(x.dtype == np.uint8 for x in arrays)
-        images = tuple(x for x, is_image in zip(arrays, order) if is_image)
-        rest = tuple(x for x, is_image in zip(arrays, order) if not is_image)
-        host = np.concatenate([np.ravel(x).astype(np.float32) for x in rest] + [np.zeros(0, np.float32)])
-        images, host = jax.device_put((images, host))  # one batched transfer
-        state, flat = self.packed(flat_params, params_spec, (order, _spec(rest)), state, images, host)
+        buf, inputs_spec = _pack_inputs(arrays)
+        state, flat = self.packed(flat_params, params_spec, inputs_spec, state, jax.device_put(buf))
         return state, flat, self.layouts[key]
+
+
+def _pack_inputs(arrays) -> tuple[np.ndarray, tuple]:
+    """A call's host arrays → (one uint8 buffer (N,), its static spec): the uint8 arrays raveled
+    in order, then every other array cast to float32 and raveled, as bytes (``_unpack_inputs``
+    undoes it inside the jit)."""
+    order = tuple(x.dtype == np.uint8 for x in arrays)
+    images = [x for x, is_image in zip(arrays, order) if is_image]
+    rest = tuple(x for x, is_image in zip(arrays, order) if not is_image)
+    floats = np.concatenate([np.ravel(x).astype(np.float32) for x in rest] + [np.zeros(0, np.float32)])
+    buf = np.concatenate([np.ravel(x) for x in images] + [floats.view(np.uint8)])
+    return buf, (order, tuple(x.shape for x in images), _spec(rest))
+
+
+def _unpack_inputs(buf, inputs_spec) -> list:
+    """``_pack_inputs``' buffer (on the device, traced) → the arrays in their order; the float
+    ones in their own dtypes (``_Spec``)."""
+    order, image_shapes, rest_spec = inputs_spec
+    ends = np.cumsum([0] + [int(np.prod(shape)) for shape in image_shapes])
+    images = iter([buf[a:b].reshape(shape) for a, b, shape in zip(ends[:-1], ends[1:], image_shapes)])
+    floats = jax.lax.bitcast_convert_type(buf[int(ends[-1]):].reshape(-1, 4), jnp.float32)
+    rest = iter(rest_spec.unpack(floats))
+    return [next(images) if is_image else next(rest) for is_image in order]
 
 
 def _make_step(fn) -> _Step:
     """fn(params, state, *inputs) → (state, WindowOutputs) as a ``_Step``."""
     tree = jax.jit(fn)
 
-    def packed(flat_params, params_spec, inputs_spec, state, images, host):
-        order, rest_spec = inputs_spec
-        images, rest = iter(images), iter(rest_spec.unpack(host))
-        inputs = [next(images) if is_image else next(rest) for is_image in order]
-        state, out = tree(params_spec.unpack(flat_params), state, *inputs)
+    def packed(flat_params, params_spec, inputs_spec, state, buf):
+        state, out = tree(params_spec.unpack(flat_params), state, *_unpack_inputs(buf, inputs_spec))
         return state, jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()])
 
     return _Step(tree, jax.jit(packed, static_argnums=(1, 2)), {}, [])

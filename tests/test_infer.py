@@ -240,6 +240,23 @@ def test_packed_arguments_round_trip_exactly():
         np.testing.assert_array_equal(np.asarray(back[name]), x, err_msg=name)
 
 
+def test_a_calls_inputs_round_trip_exactly_through_one_buffer():
+    """``_pack_inputs`` → one uint8 buffer → ``_unpack_inputs`` inside a jit: uint8 images of
+    several shapes and float32 / bool / small-integer inputs, interleaved, come back in their
+    order with their shapes, dtypes and values exactly."""
+    rng = np.random.default_rng(0)
+    arrays = [rng.integers(0, 256, (1, 3, 5, 5, 3)).astype(np.uint8), rng.normal(size=(1, 3, 3)).astype(np.float32),
+              np.asarray(True), rng.integers(0, 256, (2, 7)).astype(np.uint8), np.asarray([-3, 12], np.int32),
+              np.asarray([np.inf, -0.0, 1e-30], np.float32)]
+    buf, spec = infer_mod._pack_inputs(arrays)
+    assert buf.dtype == np.uint8 and buf.shape == (75 * 3 + 14 + 4 * (9 + 1 + 2 + 3),)
+    back = jax.jit(infer_mod._unpack_inputs, static_argnums=1)(jax.device_put(buf), spec)
+    assert len(back) == len(arrays)
+    for i, (x, y) in enumerate(zip(arrays, back)):
+        assert y.shape == x.shape and y.dtype == x.dtype, i
+        np.testing.assert_array_equal(np.asarray(y), x, err_msg=str(i))
+
+
 def test_params_are_packed_once_per_params_object(monkeypatch):
     """A second call with the same parameters reuses their packed vector; other parameter
     objects (here equal values in new arrays) are packed again, and give the same motion."""
