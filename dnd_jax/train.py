@@ -300,6 +300,23 @@ def _save_checkpoint(path, params, cfg, info: dict) -> None:
     (Path(path) / TRAINING_INFO).write_text(json.dumps(info, indent=1))
 
 
+def restore_checkpoint(mgr, step: int, state: dict) -> dict:
+    """``fit``'s checkpoint at ``step`` → {"state": in ``state``'s structure, "meta": {...}}, or a
+    ValueError that says why it cannot be: a checkpoint whose parameters or optimiser state have
+    another layout, e.g. one saved before the optimiser state became one flat vector
+    (``make_optimizer``, 2026-12-23), cannot be resumed by this code."""
+    import orbax.checkpoint as ocp
+
+    try:
+        return mgr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(jax.tree_util.tree_map(np.asarray, state)),
+            meta=ocp.args.JsonRestore()))
+    except ValueError as e:
+        raise ValueError(f"resume: the checkpoint of step {step} in {mgr.directory} does not match this code's "
+                         "parameters and optimiser state (saved by another version or config?); resume it with "
+                         f"the code that wrote it, or train into a new output folder. Orbax: {str(e)[:300]}") from e
+
+
 def fit(cfg: model_lib.ModelConfig, tc: TrainConfig, params, opt, step_fn, evaluate, make_batches,
         n_items: int, steps_per_epoch: int, out_dir, *, resume: bool = False, log=print, info: dict,
         opt_params=None, time_limit_s: float | None = None, stop_after_epochs: int | None = None) -> dict:
@@ -332,9 +349,7 @@ def fit(cfg: model_lib.ModelConfig, tc: TrainConfig, params, opt, step_fn, evalu
     mgr = ocp.CheckpointManager(out_dir / "ckpt", options=ocp.CheckpointManagerOptions(max_to_keep=2))
     if resume and mgr.latest_step() is not None:
         step0 = mgr.latest_step()
-        restored = mgr.restore(step0, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(jax.tree_util.tree_map(np.asarray, state)),
-            meta=ocp.args.JsonRestore()))
+        restored = restore_checkpoint(mgr, step0, state)
         state = restored["state"]
         start_epoch, best = restored["meta"]["epoch"] + 1, restored["meta"]["best"]
         log(f"resumed from epoch {start_epoch - 1} (best val {best:.4f})")

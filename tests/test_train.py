@@ -176,3 +176,25 @@ def test_a_non_finite_gradient_skips_the_step():
     clean = train_lib.finite_update(opt, g1, state, params)[0]
     for x, y in zip(jax.tree_util.tree_leaves(after_bad), jax.tree_util.tree_leaves(clean)):
         np.testing.assert_array_equal(x, y)
+
+
+def test_resuming_a_checkpoint_of_another_layout_names_the_problem(tmp_path):
+    """A checkpoint whose optimiser state is per leaf (the layout before optax.flatten) does not
+    restore into today's flat state: a ValueError that says resume and where, not orbax's
+    bare tree diff."""
+    import orbax.checkpoint as ocp
+
+    params, _ = _leafy_params_and_grads()
+    old = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-3))
+    mgr = ocp.CheckpointManager(tmp_path / "ckpt")
+    mgr.save(0, args=ocp.args.Composite(
+        state=ocp.args.StandardSave({"params": params, "opt_state": jax.tree_util.tree_map(np.asarray, old.init(params))}),
+        meta=ocp.args.JsonSave({"epoch": 0, "best": 1.0})))
+    mgr.wait_until_finished()
+    new_state = {"params": params, "opt_state": train_lib.make_optimizer(train_lib.TrainConfig(), 10).init(params)}
+    with pytest.raises(ValueError, match=r"resume: the checkpoint of step 0 in .*ckpt does not match"):
+        train_lib.restore_checkpoint(mgr, 0, new_state)
+    same = {"params": params, "opt_state": old.init(params)}  # the layout it was saved with restores
+    back = train_lib.restore_checkpoint(mgr, 0, same)
+    np.testing.assert_array_equal(back["state"]["params"]["c"], params["c"])
+    assert back["meta"]["epoch"] == 0
