@@ -191,6 +191,11 @@ class _Spec(NamedTuple):
     shapes: tuple   # per leaf
     dtypes: tuple   # per leaf, as names
 
+    @property
+    def size(self) -> int:
+        """Entries of the packed vector."""
+        return sum(int(np.prod(s)) for s in self.shapes)
+
     def unpack(self, flat):
         """The vector → the leaves, each cast back to its dtype and reshaped, in their tree."""
         sizes = [int(np.prod(s)) for s in self.shapes]
@@ -246,8 +251,8 @@ class _Step(NamedTuple):
         return flat, spec
 
     def __call__(self, params, state, *inputs):
-        """inputs: the call's host arrays (uint8 ones stay apart, the rest become one float32
-        vector) → (state, flat (N,) on the device, layout: [(name, shape)] of flat's pieces)."""
+        """inputs: the call's host arrays (sent as one uint8 buffer, ``_pack_inputs``) → (state,
+        flat (N,) on the device, layout: [(name, shape)] of flat's pieces)."""
         arrays = [np.asarray(x) for x in inputs]
         key = tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves((state, arrays)))
         if key not in self.layouts:  # eval_shape costs ≈ 0.7 ms of host time a call (the CPU): once
@@ -264,21 +269,20 @@ def _pack_inputs(arrays) -> tuple[np.ndarray, tuple]:
     in order, then every other array cast to float32 and raveled, as bytes (``_unpack_inputs``
     undoes it inside the jit)."""
     order = tuple(x.dtype == np.uint8 for x in arrays)
-    images = [x for x, is_image in zip(arrays, order) if is_image]
+    images = tuple(x for x, is_image in zip(arrays, order) if is_image)
     rest = tuple(x for x, is_image in zip(arrays, order) if not is_image)
     floats = np.concatenate([np.ravel(x).astype(np.float32) for x in rest] + [np.zeros(0, np.float32)])
     buf = np.concatenate([np.ravel(x) for x in images] + [floats.view(np.uint8)])
-    return buf, (order, tuple(x.shape for x in images), _spec(rest))
+    return buf, (order, _spec(images), _spec(rest))
 
 
 def _unpack_inputs(buf, inputs_spec) -> list:
     """``_pack_inputs``' buffer (on the device, traced) → the arrays in their order; the float
     ones in their own dtypes (``_Spec``)."""
-    order, image_shapes, rest_spec = inputs_spec
-    ends = np.cumsum([0] + [int(np.prod(shape)) for shape in image_shapes])
-    images = iter([buf[a:b].reshape(shape) for a, b, shape in zip(ends[:-1], ends[1:], image_shapes)])
-    floats = jax.lax.bitcast_convert_type(buf[int(ends[-1]):].reshape(-1, 4), jnp.float32)
-    rest = iter(rest_spec.unpack(floats))
+    order, image_spec, rest_spec = inputs_spec
+    n = image_spec.size
+    images = iter(image_spec.unpack(buf[:n]))
+    rest = iter(rest_spec.unpack(jax.lax.bitcast_convert_type(buf[n:].reshape(-1, 4), jnp.float32)))
     return [next(images) if is_image else next(rest) for is_image in order]
 
 
