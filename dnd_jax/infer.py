@@ -18,6 +18,7 @@ people) or ``"mediapipe"`` (BlazePose, ``dnd_jax.frontends.mediapipe``, the moti
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -142,12 +143,15 @@ def _load_checkpoint(folder: Path, stamp: tuple):
     return jax.device_put(params), cfg
 
 
-def make_crops(frames: np.ndarray, boxes3: np.ndarray, size: int) -> np.ndarray:
-    """Square person crops (T, S, S, 3) uint8; black outside the frame (letterbox)."""
-    out = np.empty((frames.shape[0], size, size, 3), np.uint8)
-    for t, (frame, box) in enumerate(zip(frames, boxes3)):
-        out[t] = cv2.warpAffine(frame, crop_affine(box, size), (size, size), flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+def make_crops(frames: np.ndarray, boxes3: np.ndarray, size: int, index=None) -> np.ndarray:
+    """Square person crops (n, S, S, 3) uint8 of frames (T, H, W, 3) with boxes3 (T, 3) at
+    ``index`` (n,) (default: all T, in order); black outside the frame (letterbox). Each crop is
+    written in place into the output, and only the indexed frames are read (no copy of them)."""
+    index = np.arange(frames.shape[0]) if index is None else np.asarray(index)
+    out = np.empty((len(index), size, size, 3), np.uint8)
+    for t, (i, A) in enumerate(zip(index, crop_affine(boxes3[index], size))):
+        cv2.warpAffine(frames[i], A, (size, size), dst=out[t], flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out
 
 
@@ -189,16 +193,16 @@ class _Spec(NamedTuple):
 
     treedef: Any
     shapes: tuple   # per leaf
-    dtypes: tuple   # per leaf, as names
+    dtypes: tuple   # per leaf (NumPy dtypes)
 
     @property
     def size(self) -> int:
         """Entries of the packed vector."""
-        return sum(int(np.prod(s)) for s in self.shapes)
+        return sum(math.prod(s) for s in self.shapes)
 
     def unpack(self, flat):
         """The vector → the leaves, each cast back to its dtype and reshaped, in their tree."""
-        sizes = [int(np.prod(s)) for s in self.shapes]
+        sizes = [math.prod(s) for s in self.shapes]
         offsets = np.concatenate([[0], np.cumsum(sizes)])
         leaves = [flat[a:b].reshape(shape).astype(dt)
                   for a, b, shape, dt in zip(offsets[:-1], offsets[1:], self.shapes, self.dtypes)]
@@ -208,7 +212,7 @@ class _Spec(NamedTuple):
 def _spec(tree) -> _Spec:
     """The ``_Spec`` of a tree of arrays (NumPy or JAX: anything with a shape and a dtype)."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    return _Spec(treedef, tuple(x.shape for x in leaves), tuple(x.dtype.name for x in leaves))
+    return _Spec(treedef, tuple(x.shape for x in leaves), tuple(np.dtype(x.dtype) for x in leaves))
 
 
 @jax.jit
@@ -260,7 +264,9 @@ class _Step(NamedTuple):
             self.layouts[key] = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
         flat_params, params_spec = self._flat_params(params)
         buf, inputs_spec = _pack_inputs(arrays)
-        state, flat = self.packed(flat_params, params_spec, inputs_spec, state, jax.device_put(buf))
+        # The NumPy buffer straight into the jit: its C++ dispatch copies it to the device, where
+        # ``jax.device_put`` first took ≈ 0.1 ms of Python (the 2-core CPU).
+        state, flat = self.packed(flat_params, params_spec, inputs_spec, state, buf)
         return state, flat, self.layouts[key]
 
 
@@ -299,11 +305,14 @@ def _make_step(fn) -> _Step:
 
 def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:
     """One call's fetched vector → {name: (n, win, ...) or (n, 10) array}."""
-    sizes = [int(np.prod(shape)) for _, shape in layout]
+    sizes = [math.prod(shape) for _, shape in layout]
     if flat.shape != (sum(sizes),):
         raise ValueError(f"flat: expected shape ({sum(sizes)},) from the layout, got {flat.shape}")
-    parts = np.split(flat, np.cumsum(sizes)[:-1])
-    return {name: part.reshape(shape) for (name, shape), part in zip(layout, parts)}
+    out, a = {}, 0
+    for (name, shape), n in zip(layout, sizes):
+        out[name] = flat[a:a + n].reshape(shape)
+        a += n
+    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -384,7 +393,7 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         step = _clip_step_motion(config)
     else:
         idx = model_rate_frames(T, fps, model_fps)
-        crops_all = make_crops(frames[idx], boxes3[idx], config.crop_size)
+        crops_all = make_crops(frames, boxes3, config.crop_size, idx)
         T = len(idx)
         valid = np.ones(T, bool)
         step = _clip_step(config)

@@ -182,6 +182,33 @@ def test_default_intrinsics_fov_across_the_longer_side():
     assert (port[0, 2], port[1, 2]) == (land[1, 2], land[0, 2])
 
 
+def test_crops_are_the_indexed_frames_boxes_letterboxed():
+    """make_crops(frames, boxes, S, index): crop t is frame index[t] seen through box index[t],
+    by crop_affine's convention (crop pixel k's centre at image c − b/2 + (k + ½) b/S): a square
+    drawn in each frame lands on the crop pixels that convention gives, the frame's grey ground
+    around it, and what lies outside the frame is black (letterbox)."""
+    T, H, W, S = 3, 60, 80, 20
+    frames = np.full((T, H, W, 3), 50, np.uint8)
+    for t in range(T):
+        frames[t, 10 + 10 * t:20 + 10 * t, 30:40] = 200 + 20 * t  # rows 10 + 10t … 19 + 10t
+    boxes = np.array([[35.5, 15.5, 40.0], [35.5, 25.5, 40.0], [35.5, 15.5, 80.0]])
+    crops = infer_mod.make_crops(frames, boxes, S, np.array([2, 0, 2]))
+    assert crops.shape == (3, S, S, 3) and crops.dtype == np.uint8
+    np.testing.assert_array_equal(crops[0], crops[2])
+    # Frame 0, box 0 (2 px per crop pixel): image y = −3.5 + 2k, x = 16.5 + 2k.
+    c = crops[1]
+    np.testing.assert_array_equal(c[:2], 0)            # y ≤ −1.5: above the frame
+    np.testing.assert_array_equal(c[2:7], 50)          # y = 0.5 … 8.5: ground
+    np.testing.assert_array_equal(c[7:12, 7:12], 200)  # y, x = 10.5 … 18.5, 30.5 … 38.5: the square
+    np.testing.assert_array_equal(c[7:12, 13:], 50)
+    # Frame 2, box 2 (4 px per crop pixel): image y = −22.5 + 4k, x = −2.5 + 4k.
+    c = crops[0]
+    np.testing.assert_array_equal(c[:6], 0)            # y ≤ −2.5: above the frame
+    np.testing.assert_array_equal(c[:, 0], 0)          # x = −2.5: left of it
+    np.testing.assert_array_equal(c[6:13, 1:], 50)     # y = 1.5 … 25.5: ground
+    np.testing.assert_array_equal(c[14:16, 9:11], 240)  # y and x = 33.5, 37.5: the square
+
+
 @pytest.mark.parametrize("bad, exc, match", [
     (np.zeros((4, 32, 32), np.uint8), ValueError, "rank 4"),
     (np.zeros((4, 32, 32, 4), np.uint8), ValueError, "3 channels"),

@@ -451,14 +451,18 @@ def test_camera_translation_moves_the_root(to_motion):
 
 def test_crop_affine_matches_the_normalised_coordinates():
     """cv2.warpAffine with crop_affine puts an image point at the crop pixel whose normalised
-    coordinate is 2 (u − c) / b (intensity centroid of a Gaussian blob)."""
+    coordinate is 2 (u − c) / b (intensity centroid of a Gaussian blob), for one box and for
+    each of a stack of boxes given at once."""
     H, W, S = 480, 640, 64
     u0, v0 = 301.3, 207.8
     vv, uu = np.mgrid[0:H, 0:W]
     image = np.exp(-((uu - u0) ** 2 + (vv - v0) ** 2) / (2 * 8.0**2)).astype(np.float32)
-    box = np.array([320.0, 240.0, 150.0])
-    crop = cv2.warpAffine(image, crop_affine(box, S), (S, S), flags=cv2.INTER_LINEAR)
+    boxes = np.array([[320.0, 240.0, 150.0], [290.5, 215.0, 90.0]])
     ys, xs = np.mgrid[0:S, 0:S]
-    centroid = np.array([(crop * xs).sum(), (crop * ys).sum()]) / crop.sum()
-    normalised = (2 * centroid + 1) / S - 1  # crop pixel k's centre is at (2k + 1)/S − 1
-    np.testing.assert_allclose(normalised, 2 * (np.array([u0, v0]) - box[:2]) / box[2], atol=2e-3)
+    stacked = crop_affine(boxes, S)
+    assert stacked.shape == (2, 2, 3)
+    for box, A in [(boxes[0], crop_affine(boxes[0], S))] + list(zip(boxes, stacked)):
+        crop = cv2.warpAffine(image, A, (S, S), flags=cv2.INTER_LINEAR)
+        centroid = np.array([(crop * xs).sum(), (crop * ys).sum()]) / crop.sum()
+        normalised = (2 * centroid + 1) / S - 1  # crop pixel k's centre is at (2k + 1)/S − 1
+        np.testing.assert_allclose(normalised, 2 * (np.array([u0, v0]) - box[:2]) / box[2], atol=2e-3)

@@ -209,12 +209,17 @@ def _check_shape(name, x, shape):
 def crop_affine(box, crop_size: int):
     """The 2×3 affine taking image pixels to crop pixels (for ``cv2.warpAffine``), numpy.
 
-    box (3,) = (c_x, c_y, b) pixels. Crop pixel k's centre ↔ image ``c − b/2 + (k + ½) b/S``,
-    the convention under which the normalised coordinates of the module docstring hold."""
-    cx, cy, b = (float(v) for v in np.asarray(box, dtype=np.float64))
+    box (..., 3) = (c_x, c_y, b) pixels → (..., 2, 3) float64 (one box, or a clip's at once).
+    Crop pixel k's centre ↔ image ``c − b/2 + (k + ½) b/S``, the convention under which the
+    normalised coordinates of the module docstring hold."""
+    box = np.asarray(box, dtype=np.float64)
+    cx, cy, b = box[..., 0], box[..., 1], box[..., 2]
     k = crop_size / b
-    return np.array([[k, 0.0, crop_size / 2.0 - 0.5 - k * cx],
-                     [0.0, k, crop_size / 2.0 - 0.5 - k * cy]])
+    out = np.zeros(box.shape[:-1] + (2, 3))
+    out[..., 0, 0] = out[..., 1, 1] = k
+    out[..., 0, 2] = crop_size / 2.0 - 0.5 - k * cx
+    out[..., 1, 2] = crop_size / 2.0 - 0.5 - k * cy
+    return out
 
 
 def _focal(intrinsics):
