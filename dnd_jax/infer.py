@@ -265,7 +265,8 @@ class _Step(NamedTuple):
         flat_params, params_spec = self._flat_params(params)
         buf, inputs_spec = _pack_inputs(arrays)
         # The NumPy buffer straight into the jit: its C++ dispatch copies it to the device, where
-        # ``jax.device_put`` first took ≈ 0.1 ms of Python (the 2-core CPU).
+        # ``jax.device_put`` first took ≈ 0.15 ms of Python (the 2-core CPU; −0.4 to −0.75 ms per
+        # call with the rest of the host trim, the H100 host, benchmarks/NOTES.md).
         state, flat = self.packed(flat_params, params_spec, inputs_spec, state, buf)
         return state, flat, self.layouts[key]
 
