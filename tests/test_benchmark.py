@@ -387,7 +387,25 @@ def test_sections_can_be_left_out():
     assert "skipped" in res["model"]
     table = timing.format_table(res)
     assert "rollout and peers: not requested" in table and "not requested (model=False)" in table
+    # Even a run of nothing records the host's speed at its start and its end, and prints it.
+    for when in ("start", "end"):
+        hs = res["host_speed"][when]
+        assert hs["n"] == 200 and 0 < hs["python_us"] < 1e6 and 0 < hs["dispatch_us"] < 1e6, (when, hs)
+    assert "host speed (start / end): Python workload" in table
     json.dumps(res)
+
+
+def test_host_speed_times_its_workload(monkeypatch):
+    """``host_speed``'s Python figure is the time of ``_python_work``: with the workload made
+    ten times longer the figure grows by far more than this machine's noise; and a count of
+    timings below 1 is refused by name."""
+    base = timing.host_speed(n=30)["python_us"]
+    work = timing._python_work
+    monkeypatch.setattr(timing, "_python_work", lambda: work(20_000))
+    longer = timing.host_speed(n=30)["python_us"]
+    assert longer > 4 * base, (base, longer)
+    with pytest.raises(ValueError, match="n: expected at least 1"):
+        timing.host_speed(n=0)
 
 
 def test_window_opt_ins_are_chosen_on_the_command_line():

@@ -1260,13 +1260,48 @@ def environment() -> dict:
     }
 
 
+def _python_work(n: int = 2000) -> float:
+    """A fixed pure-Python workload (small tuples, a dict, float arithmetic: the kind of work
+    ``infer``'s host side does) for ``host_speed``."""
+    d = {}
+    for i in range(n):
+        d[(i, i & 7)] = i * 0.5
+    return sum(d.values())
+
+
+def host_speed(n: int = 200) -> dict:
+    """How fast this host is right now, to tell a slow host from slow code: the medians of ``n``
+    timings of ``_python_work`` and of a trivial jitted call on the default device, dispatched
+    and waited for (the floor of every batch-1 figure).  → {"python_us", "dispatch_us", "n"}
+
+    Why: the same code's one-window ``infer`` took 6.19, 4.11 and 5.30 ms in three runs minutes
+    apart on one H100 machine (benchmarks/NOTES.md, 2026-12-23), the host's speed moving between
+    them; ``run`` records this at its start and its end, so each run says which host it had."""
+    if n < 1:
+        raise ValueError(f"n: expected at least 1 timing, got {n}")
+    f = jax.jit(lambda x: x + 1)
+    x = jax.device_put(np.float32(0))
+    f(x).block_until_ready()
+    _python_work()
+    py, disp = [], []
+    for _ in range(n):
+        t = time.perf_counter()
+        _python_work()
+        py.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        f(x).block_until_ready()
+        disp.append(time.perf_counter() - t)
+    return {"python_us": 1e6 * float(np.median(py)), "dispatch_us": 1e6 * float(np.median(disp)), "n": n}
+
+
 def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
         checkpoint: Callable[[dict], None] | None = None) -> dict:
     """Everything: environment, one-step cost, our rollout, the peers, the networks.
 
     ``checkpoint(result)`` is called after each section with what is done so far (the CLI
     writes the JSON each time, so a long run that dies keeps its finished sections)."""
-    result: dict = {"environment": environment(), "config": dataclasses.asdict(bcfg)}
+    result: dict = {"environment": environment(), "config": dataclasses.asdict(bcfg),
+                    "host_speed": {"start": host_speed()}}
     save = checkpoint or (lambda r: None)
     if bcfg.rollout:
         mj_model = template_mj_model()
@@ -1294,6 +1329,7 @@ def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
         result["model"] = {"skipped": "not requested (model=False)"}
     peak = peak_device_memory()
     result["peak_device_bytes"] = peak if peak is not None else "not reported by this device"
+    result["host_speed"]["end"] = host_speed()
     return result
 
 
@@ -1354,6 +1390,12 @@ def format_table(res: dict) -> str:
     head = (f"dnd_jax benchmark — {env['device']} ({env['host_cpu_count']} host CPUs), jax {env['jax']}, "
             f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {res['config']['dtype']}, T = {res['config']['T']}, "
             f"{env['date']}")
+    hs = res.get("host_speed", {})  # absent in JSONs written before 2026-12-23's late runs
+    if "start" in hs:
+        ends = [hs["start"]] + ([hs["end"]] if "end" in hs else [])
+        head += ("\nhost speed (" + " / ".join(("start", "end")[:len(ends)]) + "): Python workload "
+                 + " / ".join(f"{h['python_us']:.0f}" for h in ends) + " µs, trivial jitted call "
+                 + " / ".join(f"{h['dispatch_us']:.0f}" for h in ends) + " µs")
     if "skipped" in ro:
         return "\n".join([head, "", f"rollout and peers: {ro['skipped']}", _format_model(res), _format_profiles(res)])
     lines = [head, "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s} {'host ms':>9s}"]
