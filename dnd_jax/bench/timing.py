@@ -1390,7 +1390,7 @@ def format_table(res: dict) -> str:
     head = (f"dnd_jax benchmark — {env['device']} ({env['host_cpu_count']} host CPUs), jax {env['jax']}, "
             f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {res['config']['dtype']}, T = {res['config']['T']}, "
             f"{env['date']}")
-    hs = res.get("host_speed", {})  # absent in JSONs written before 2026-12-23's late runs
+    hs = res.get("host_speed", {})  # absent in the JSONs written before it was added (2026-12-23)
     if "start" in hs:
         ends = [hs["start"]] + ([hs["end"]] if "end" in hs else [])
         head += ("\nhost speed (" + " / ".join(("start", "end")[:len(ends)]) + "): Python workload "
