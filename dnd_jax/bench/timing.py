@@ -1391,11 +1391,11 @@ def format_table(res: dict) -> str:
             f"mujoco {env['mujoco']}, mjx {env['mujoco_mjx']}, {res['config']['dtype']}, T = {res['config']['T']}, "
             f"{env['date']}")
     hs = res.get("host_speed", {})  # absent in the JSONs written before it was added (2026-12-23)
-    if "start" in hs:
-        ends = [hs["start"]] + ([hs["end"]] if "end" in hs else [])
-        head += ("\nhost speed (" + " / ".join(("start", "end")[:len(ends)]) + "): Python workload "
-                 + " / ".join(f"{h['python_us']:.0f}" for h in ends) + " µs, trivial jitted call "
-                 + " / ".join(f"{h['dispatch_us']:.0f}" for h in ends) + " µs")
+    whens = [w for w in ("start", "end") if w in hs]
+    if whens:
+        figs = lambda key: " / ".join(f"{hs[w][key]:.0f}" for w in whens)  # noqa: E731
+        head += (f"\nhost speed ({' / '.join(whens)}): Python workload {figs('python_us')} µs, "
+                 f"trivial jitted call {figs('dispatch_us')} µs")
     if "skipped" in ro:
         return "\n".join([head, "", f"rollout and peers: {ro['skipped']}", _format_model(res), _format_profiles(res)])
     lines = [head, "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s} {'host ms':>9s}"]
