@@ -293,15 +293,25 @@ def _unpack_inputs(buf, inputs_spec) -> list:
     return [next(images) if is_image else next(rest) for is_image in order]
 
 
+# XLA options of the compiled step. On a GPU, XLA records runs of kernels into CUDA graphs, by
+# default with the nodes in its latency-hiding scheduler's order; CONCURRENT gives each node the
+# data dependencies it has instead, so independent kernels (many, in a batch-1 step of small
+# ones) may overlap on the device. H200, 2026-12-24, same process alternated (benchmarks/NOTES.md):
+# the one-window infer 5.19 against 5.54 ms, the model window 3.66 against 3.96 ms; the motion
+# identical. Other backends ignore the option.
+STEP_COMPILER_OPTIONS = {"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
+
+
 def _make_step(fn) -> _Step:
-    """fn(params, state, *inputs) → (state, WindowOutputs) as a ``_Step``."""
+    """fn(params, state, *inputs) → (state, WindowOutputs) as a ``_Step``, compiled with
+    ``STEP_COMPILER_OPTIONS``."""
     tree = jax.jit(fn)
 
     def packed(flat_params, params_spec, inputs_spec, state, buf):
         state, out = tree(params_spec.unpack(flat_params), state, *_unpack_inputs(buf, inputs_spec))
         return state, jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()])
 
-    return _Step(tree, jax.jit(packed, static_argnums=(1, 2)), {}, [])
+    return _Step(tree, jax.jit(packed, static_argnums=(1, 2), compiler_options=STEP_COMPILER_OPTIONS), {}, [])
 
 
 def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:

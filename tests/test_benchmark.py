@@ -87,7 +87,7 @@ def test_json_has_every_figure(result):
     assert table.count("interleaved:") >= 2
     if "skipped" not in model["forward_window"]:  # every window opt-in, XLA's options among them
         for name in ("horn_kabsch", "ik_by_joint", "flax_gru", "gpu_unroll_16", "no_cuda_graphs",
-                     "cuda_graphs_fusions_only", "cuda_graph_min_100"):
+                     "cuda_graphs_fusions_only", "cuda_graph_min_100", "cuda_graphs_concurrent"):
             fig = model["forward_window"]["batch1_opt_in"][name]
             assert "median_ms" in fig and fig["interleaved"]["n"] >= 2, name
             assert f"with {name}" in table

@@ -1117,6 +1117,9 @@ WINDOW_OPT_INS = {
     "no_cuda_graphs": XLAOptions({"xla_gpu_enable_command_buffer": ""}),
     "cuda_graphs_fusions_only": XLAOptions({"xla_gpu_enable_command_buffer": "FUSION"}),
     "cuda_graph_min_100": XLAOptions({"xla_gpu_graph_min_graph_size": 100}),
+    # The graphs' nodes ordered by their data dependencies (independent kernels may overlap on
+    # the device) instead of XLA's default, the latency-hiding scheduler's order.
+    "cuda_graphs_concurrent": XLAOptions({"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}),
 }
 
 
