@@ -18,7 +18,9 @@ people) or ``"mediapipe"`` (BlazePose, ``dnd_jax.frontends.mediapipe``, the moti
 from __future__ import annotations
 
 import functools
+import itertools
 import math
+import operator
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -50,6 +52,8 @@ def model_rate_frames(n_frames: int, fps: float, model_fps: float) -> np.ndarray
     The rollout integrates at the model's rate (``cfg.rollout.fps``, DyNet and the PD gains are
     trained there), so a video at another rate is sampled at that rate first; the returned
     ``Motion`` is at the model's rate (its ``fps``)."""
+    if fps == model_fps:  # every frame (what the nearest-frame rule gives; without its arrays)
+        return np.arange(n_frames)
     from dnd_jax.data.motion import sample_positions
 
     i0, w = sample_positions(n_frames, fps, model_fps)
@@ -122,9 +126,13 @@ def _resolve_params(params, config, frontend: str = "backbone"):
     # once per window; device arrays are left alone, and the step packs them into one vector
     # once per params object (``_Step``). NumPy ones are copied anew in every call: they can
     # change in place between calls (``jax.device_put(params)`` once to skip the copy).
-    if any(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(params)):
+    # The leaves are returned for the step, whose parameter cache compares them (``_Step``):
+    # flattening the model's nested dict of 90 arrays takes ≈ 47 µs (the 2-core CPU), once.
+    leaves = jax.tree_util.tree_leaves(params)
+    if any(map(isinstance, leaves, itertools.repeat(np.ndarray))):
         params = jax.device_put(params)
-    return params, config
+        leaves = jax.tree_util.tree_leaves(params)
+    return params, config, leaves
 
 
 def _folder_stamp(folder: Path) -> tuple:
@@ -245,24 +253,25 @@ class _Step(NamedTuple):
     layouts: dict        # the layout per shapes and dtypes of the arguments after params
     params_cache: list   # [(the params' leaves, flat, spec)], the last few params objects
 
-    def _flat_params(self, params):
-        leaves = jax.tree_util.tree_leaves(params)
+    def _flat_params(self, params, leaves):
         for cached, flat, spec in self.params_cache:
-            if len(cached) == len(leaves) and all(a is b for a, b in zip(cached, leaves)):
+            if len(cached) == len(leaves) and all(map(operator.is_, cached, leaves)):
                 return flat, spec
         flat, spec = _concat_on_device(leaves), _spec(params)
         self.params_cache[:] = [(leaves, flat, spec)] + self.params_cache[:1]
         return flat, spec
 
-    def __call__(self, params, state, *inputs):
-        """inputs: the call's host arrays (sent as one uint8 buffer, ``_pack_inputs``) → (state,
-        flat (N,) on the device, layout: [(name, shape)] of flat's pieces)."""
+    def __call__(self, params, leaves, state, *inputs):
+        """params and their leaves (``jax.tree_util.tree_leaves(params)``, the caller's: one
+        flattening per ``infer`` call), inputs: the call's host arrays (sent as one uint8 buffer,
+        ``_pack_inputs``) → (state, flat (N,) on the device, layout: [(name, shape)] of flat's
+        pieces)."""
         arrays = [np.asarray(x) for x in inputs]
         key = tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves((state, arrays)))
         if key not in self.layouts:  # eval_shape costs ≈ 0.7 ms of host time a call (the CPU): once
             out = jax.eval_shape(self.tree, params, state, *arrays)[1]
             self.layouts[key] = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
-        flat_params, params_spec = self._flat_params(params)
+        flat_params, params_spec = self._flat_params(params, leaves)
         buf, inputs_spec = _pack_inputs(arrays)
         # The NumPy buffer straight into the jit: its C++ dispatch copies it to the device, where
         # ``jax.device_put`` first took ≈ 0.15 ms of Python (the 2-core CPU; −0.4 to −0.75 ms per
@@ -383,7 +392,7 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
     if fps is None:
         fps = file_fps or 30.0
     _check_fps(fps)
-    params, config = _resolve_params(params, config, frontend)
+    params, config, leaves = _resolve_params(params, config, frontend)
     T, H, W, _ = frames.shape
     K = default_intrinsics(W, H, fov_deg) if K is None else np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
@@ -411,12 +420,12 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
 
     if frontend == "mediapipe":
         def run(w0, n, first, state):
-            return step(params, state, _windows(q_kin_all, w0, n, win), np.tile(betas, (n, 1)), first)
+            return step(params, leaves, state, _windows(q_kin_all, w0, n, win), np.tile(betas, (n, 1)), first)
     else:
         boxes32, K32 = boxes3.astype(np.float32), K.astype(np.float32)
 
         def run(w0, n, first, state):
-            return step(params, state, _windows(crops_all, w0, n, win), _windows(boxes32, w0, n, win), K32, first)
+            return step(params, leaves, state, _windows(crops_all, w0, n, win), _windows(boxes32, w0, n, win), K32, first)
     return _run_windows(run, T, win, valid, model_fps, progress)
 
 
@@ -441,8 +450,10 @@ def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Mo
         bar.close()
     # One transfer of one array per call (MOTION_OUTPUTS); on a GPU each fetch is a wait.
     outs = [_unpack(f, lay) for f, lay in zip(jax.device_get(flats), layouts)]
-    # (n, win, ...) per call → frames (T, ...); the padding at the clip's end dropped.
-    cat = lambda name: np.concatenate([o[name].reshape((-1,) + o[name].shape[2:]) for o in outs], axis=0)[:T]  # noqa: E731
+    def cat(name):  # (n, win, ...) per call → frames (T, ...), a copy; the padding at the clip's end dropped
+        parts = [o[name].reshape((-1,) + o[name].shape[2:]) for o in outs]
+        return parts[0][:T].copy() if len(parts) == 1 else np.concatenate(parts, axis=0)[:T]
+
     g = cat("g")
     return Motion(
         **{name: cat(name) for name in MOTION_OUTPUTS if name not in ("g", "betas")},
@@ -468,7 +479,7 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     if betas.shape != (10,):
         raise ValueError(f"betas: expected shape (10,), got {betas.shape}")
     _check_fps(fps)
-    params, config = _resolve_params(params, config)
+    params, config, leaves = _resolve_params(params, config)
     model_fps = config.rollout.fps
     if fps != model_fps:
         from dnd_jax.data.motion import resample_q
@@ -479,5 +490,5 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     T = q_kin.shape[0]
 
     def run(w0, n, first, state):
-        return step(params, state, _windows(q_kin, w0, n, win), np.tile(betas, (n, 1)), first)
+        return step(params, leaves, state, _windows(q_kin, w0, n, win), np.tile(betas, (n, 1)), first)
     return _run_windows(run, T, win, np.ones(T, bool), model_fps, progress)

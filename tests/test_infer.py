@@ -322,3 +322,17 @@ def test_a_checkpoint_is_read_once_until_it_is_saved_again(tmp_path, monkeypatch
     checkpoint.save(own, params, cfg.replace(window=cfg.window // 2))
     third = infer_mod._resolve_params(None, None, "mediapipe")
     assert len(reads) == 2 and third[1].window == cfg.window // 2
+
+
+@pytest.mark.parametrize("n, fps", [(50, 30.0), (1, 30.0), (61, 60.0), (40, 25.0), (33, 24.0), (121, 120.0)])
+def test_model_rate_frames_are_the_frames_nearest_the_model_times(n, fps):
+    """Model frame k (time k / 30 s) reads the input frame nearest that time, i / fps, while
+    the time stays within the clip; at the model's own rate that is every frame."""
+    from dnd_jax.infer import model_rate_frames
+
+    idx = model_rate_frames(n, fps, 30.0)
+    times = np.arange(int(np.floor((n - 1) / fps * 30.0 + 1e-9)) + 1) / 30.0
+    nearest = np.minimum(np.floor(times * fps + 0.5 + 1e-9).astype(int), n - 1)
+    np.testing.assert_array_equal(idx, nearest)
+    if fps == 30.0:
+        np.testing.assert_array_equal(idx, np.arange(n))
