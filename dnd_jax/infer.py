@@ -450,6 +450,7 @@ def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Mo
         bar.close()
     # One transfer of one array per call (MOTION_OUTPUTS); on a GPU each fetch is a wait.
     outs = [_unpack(f, lay) for f, lay in zip(jax.device_get(flats), layouts)]
+
     def cat(name):  # (n, win, ...) per call → frames (T, ...), a copy; the padding at the clip's end dropped
         parts = [o[name].reshape((-1,) + o[name].shape[2:]) for o in outs]
         return parts[0][:T].copy() if len(parts) == 1 else np.concatenate(parts, axis=0)[:T]
