@@ -58,6 +58,9 @@ def test_json_has_every_figure(result):
     assert "skipped" in model["forward_window"] or "median_ms" in model["forward_window"]["batch1"]["fwd"]
     assert "skipped" in model["infer"] or "median_ms" in model["infer"]
     if "median_ms" in model["infer"]:
+        from dnd_jax.infer import STEP_COMPILER_OPTIONS
+
+        assert model["infer"]["step_compiler_options"] == STEP_COMPILER_OPTIONS
         lv = model["infer"]["long_video"]
         assert lv["video"][0] == lv["windows"] * 4 and lv["per_window_ms"] == pytest.approx(lv["median_ms"] / lv["windows"])
     # The dynamics stage's training step as experiments.train compiles it, on 2 windows.
@@ -85,6 +88,8 @@ def test_json_has_every_figure(result):
     assert "train step" in table and "per step of 2 windows" in table and "with the cholesky route" in table
     assert f"fwd+bwd, remat {flipped}" in table and f"with remat {flipped}:" in table
     assert table.count("interleaved:") >= 2
+    if "median_ms" in model["infer"]:
+        assert "its step compiled with xla_gpu_command_buffer_scheduling_mode = CONCURRENT" in table
     if "skipped" not in model["forward_window"]:  # every window opt-in, XLA's options among them
         for name in ("horn_kabsch", "ik_by_joint", "flax_gru", "gpu_unroll_16", "no_cuda_graphs",
                      "cuda_graphs_fusions_only", "cuda_graph_min_100", "cuda_graphs_concurrent"):

@@ -1150,6 +1150,7 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
     default's figures)."""
     try:
         from dnd_jax import model as M
+        from dnd_jax.infer import STEP_COMPILER_OPTIONS
         from dnd_jax.infer import infer as infer_fn
     except ImportError as e:
         msg = {"skipped": f"model not available: {e}"}
@@ -1206,7 +1207,9 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         first_s = time.perf_counter() - t0
         tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
                         warmup=bcfg.warmup)
-        inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s, **tm.to_dict()}
+        # The XLA options infer's step is compiled with (the window above has XLA's defaults).
+        inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s,
+               "step_compiler_options": dict(STEP_COMPILER_OPTIONS), **tm.to_dict()}
         if bcfg.profile:
             inf["profile"] = prof.profile_calls(run)
         # A longer clip: its windows are chained (each starts from the last one's state) but
@@ -1555,6 +1558,9 @@ def _format_model(res: dict) -> str:
         elif "median_ms" in inf:
             lines.append(f"  {'infer':12s} {inf['median_ms']:9.3f} ms per {inf['video'][0]}-frame video "
                          f"{inf['video'][1]}×{inf['video'][2]} (first call {inf['first_call_s']:.1f} s)")
+            if inf.get("step_compiler_options"):  # runs before 2026-12-24 have none
+                opts = ", ".join(f"{k} = {v}" for k, v in inf["step_compiler_options"].items())
+                lines.append(f"  {'':12s} its step compiled with {opts}")
             lv = inf.get("long_video")
             if lv:
                 lines.append(f"  {'':12s} {lv['per_window_ms']:9.3f} ms per window of a {lv['video'][0]}-frame video "
