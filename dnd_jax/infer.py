@@ -113,6 +113,13 @@ FRONTEND_CHECKPOINTS = {"mediapipe": ckpt_lib.BUNDLED.parent / "mediapipe"}
 def _resolve_params(params, config, frontend: str = "backbone"):
     """(params, config), the bundled checkpoint's when params is None: for ``frontend`` its own
     bundled checkpoint (``FRONTEND_CHECKPOINTS``) if that folder exists, else the default one."""
+    return _resolve_params_and_leaves(params, config, frontend)[:2]
+
+
+def _resolve_params_and_leaves(params, config, frontend: str = "backbone"):
+    """``_resolve_params``' (params, config) and the params' leaves, for the step's parameter
+    cache (``_Step``): flattening the model's nested dict of 90 arrays takes ≈ 47 µs (the 2-core
+    CPU), so ``infer`` does it once per call."""
     if params is None:
         own = FRONTEND_CHECKPOINTS.get(frontend)
         folder = own if own is not None and own.exists() else ckpt_lib.BUNDLED
@@ -126,8 +133,6 @@ def _resolve_params(params, config, frontend: str = "backbone"):
     # once per window; device arrays are left alone, and the step packs them into one vector
     # once per params object (``_Step``). NumPy ones are copied anew in every call: they can
     # change in place between calls (``jax.device_put(params)`` once to skip the copy).
-    # The leaves are returned for the step, whose parameter cache compares them (``_Step``):
-    # flattening the model's nested dict of 90 arrays takes ≈ 47 µs (the 2-core CPU), once.
     leaves = jax.tree_util.tree_leaves(params)
     if any(map(isinstance, leaves, itertools.repeat(np.ndarray))):
         params = jax.device_put(params)
@@ -392,7 +397,7 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
     if fps is None:
         fps = file_fps or 30.0
     _check_fps(fps)
-    params, config, leaves = _resolve_params(params, config, frontend)
+    params, config, leaves = _resolve_params_and_leaves(params, config, frontend)
     T, H, W, _ = frames.shape
     K = default_intrinsics(W, H, fov_deg) if K is None else np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
@@ -480,7 +485,7 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     if betas.shape != (10,):
         raise ValueError(f"betas: expected shape (10,), got {betas.shape}")
     _check_fps(fps)
-    params, config, leaves = _resolve_params(params, config)
+    params, config, leaves = _resolve_params_and_leaves(params, config)
     model_fps = config.rollout.fps
     if fps != model_fps:
         from dnd_jax.data.motion import resample_q
