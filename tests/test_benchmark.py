@@ -90,6 +90,11 @@ def test_json_has_every_figure(result):
     assert table.count("interleaved:") >= 2
     if "median_ms" in model["infer"]:
         assert "its step compiled with xla_gpu_command_buffer_scheduling_mode = CONCURRENT" in table
+    # the CUDA-graph A/Bs of the rollout and the training step run on a GPU only
+    gpu = jax.default_backend() == "gpu"
+    assert ("cuda_graphs_concurrent" in ro.get("batch1_opt_in", {})) == gpu
+    assert ("cuda_graphs_concurrent" in ro.get("batched_opt_in", {})) == gpu
+    assert ("xla_opt_in" in ts) == gpu
     if "skipped" not in model["forward_window"]:  # every window opt-in, XLA's options among them
         for name in ("horn_kabsch", "ik_by_joint", "flax_gru", "gpu_unroll_16", "no_cuda_graphs",
                      "cuda_graphs_fusions_only", "cuda_graph_min_100", "cuda_graphs_concurrent"):
@@ -273,6 +278,11 @@ def test_an_opt_ins_xla_options_are_its_compiles():
     assert "No such compile option" in fig["error"]
     fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, compiler_options={"xla_gpu_graph_min_graph_size": "a"})
     assert "not a valid int32" in fig["error"]
+    fig, compiled = timing._measure_opt_in_batch(lambda x: 2.0 * x, x, 3, bcfg,
+                                                 compiler_options={"xla_no_such_option": 1})
+    assert "No such compile option" in fig["error"] and fig["batch"] == 3 and compiled is None
+    fig, _ = timing._measure_opt_in_batch(lambda x: 2.0 * x, x, 3, bcfg, compiler_options=timing.CONCURRENT_GRAPHS.options)
+    assert fig["batch"] == 3 and fig["windows_per_s"] > 0
     for name, opt in timing.WINDOW_OPT_INS.items():
         if isinstance(opt, timing.XLAOptions):
             fig = timing._measure_opt_in(lambda x: 2.0 * x, x, bcfg, compiler_options=opt.options)

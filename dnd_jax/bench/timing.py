@@ -554,11 +554,11 @@ def _measure_opt_in_compiled(fn: Callable, args: tuple, bcfg: BenchConfig, defau
     return fig, compiled
 
 
-def _measure_opt_in_batch(fn: Callable, args: tuple, b: int, bcfg: BenchConfig, default: Callable | None = None
-                          ) -> tuple[dict, Callable | None]:
+def _measure_opt_in_batch(fn: Callable, args: tuple, b: int, bcfg: BenchConfig, default: Callable | None = None,
+                          compiler_options: dict | None = None) -> tuple[dict, Callable | None]:
     """``_measure_opt_in_compiled`` for a call of ``b`` windows: its figures with the batch's
     rates (``_add_rates``), or its error beside the batch."""
-    fig, compiled = _measure_opt_in_compiled(fn, args, bcfg, default)
+    fig, compiled = _measure_opt_in_compiled(fn, args, bcfg, default, compiler_options)
     if compiled is not None:
         _add_rates(fig, b, bcfg.T)
     else:
@@ -703,6 +703,10 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
         if opt_in:  # kernels this backend can run that "auto" does not pick (yet)
             out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg, exe)
                                     for name, c in opt_in.items()}
+        gpu_graphs = jax.default_backend() == "gpu"  # XLA's CUDA-graph options (elsewhere: no-ops)
+        if gpu_graphs:
+            out.setdefault("batch1_opt_in", {})["cuda_graphs_concurrent"] = _measure_opt_in(
+                rollout_fn(cfg), (body, inputs, init), bcfg, exe, CONCURRENT_GRAPHS.options)
         cache: dict[int, tuple] = {}
 
         def args(b):
@@ -720,6 +724,11 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
         if save is not None:  # what is done, should the opt-in take the process down
             save(out)
         toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd"], bcfg, defaults=fwd_exes)
+        timed = [r["batch"] for r in out["batched"]["fwd"] if r.get("batch", 1) > 1 and "median_ms" in r]
+        if gpu_graphs and timed:  # the largest batch timed, with the graphs' nodes in dependency order
+            b = timed[-1]
+            toggle["cuda_graphs_concurrent"] = [_measure_opt_in_batch(
+                batched(rollout_fn(cfg), False), args(b), b, bcfg, fwd_exes.get(b), CONCURRENT_GRAPHS.options)[0]]
         fwd_exes.clear()
         if toggle:
             out["batched_opt_in"] = toggle
@@ -1074,6 +1083,10 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         flipped = mcfg.replace(rollout=mcfg.rollout.replace(remat=other))
         alt, _ = _measure_opt_in_batch(train_lib.make_train_step(flipped, tc, opt), args, B, bcfg, step)
         out["remat_flipped"] = {"remat": other, **alt}
+        if jax.default_backend() == "gpu":  # and with XLA's CUDA graphs in dependency order
+            alt, _ = _measure_opt_in_batch(train_lib.make_train_step(mcfg, tc, opt), args, B, bcfg, step,
+                                           CONCURRENT_GRAPHS.options)
+            out["xla_opt_in"] = {"cuda_graphs_concurrent": alt}
     return out
 
 
@@ -1095,10 +1108,18 @@ INFER_LONG_WINDOWS = 8  # the longer clip of the infer figure: 8 windows of T fr
 
 
 class XLAOptions(NamedTuple):
-    """A window opt-in that is XLA's options for the window's compile, not a module setting."""
+    """XLA's options for one compile (a window opt-in, or ``CONCURRENT_GRAPHS``), not a module
+    setting."""
 
     options: dict
 
+
+# XLA records a GPU program's runs of kernels into CUDA graphs, by default with the nodes in its
+# latency-hiding scheduler's order; CONCURRENT gives each node only its data dependencies, so
+# independent kernels may overlap (``infer``'s step compiles with it: ``infer.STEP_COMPILER_OPTIONS``).
+# Timed beside the default on a GPU: the window, the batch-1 and the largest batched rollout, and
+# the training step.
+CONCURRENT_GRAPHS = XLAOptions({"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"})
 
 # The window's same-run A/Bs: name → (module, its setting, the flipped value) or XLAOptions.
 WINDOW_OPT_INS = {
@@ -1117,9 +1138,7 @@ WINDOW_OPT_INS = {
     "no_cuda_graphs": XLAOptions({"xla_gpu_enable_command_buffer": ""}),
     "cuda_graphs_fusions_only": XLAOptions({"xla_gpu_enable_command_buffer": "FUSION"}),
     "cuda_graph_min_100": XLAOptions({"xla_gpu_graph_min_graph_size": 100}),
-    # The graphs' nodes ordered by their data dependencies (independent kernels may overlap on
-    # the device) instead of XLA's default, the latency-hiding scheduler's order.
-    "cuda_graphs_concurrent": XLAOptions({"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}),
+    "cuda_graphs_concurrent": CONCURRENT_GRAPHS,  # the graphs' nodes in data-dependency order
 }
 
 
@@ -1543,6 +1562,11 @@ def _format_model(res: dict) -> str:
                          "(the dynamics stage: DyNet + PD + rollout, fwd+bwd, Adam)")
             for name, f in ts.get("batch_route_opt_in", {}).items():
                 lines.append(f"  {'':12s} with the {name.removesuffix('_route')} route: "
+                             + (f"failed: {f['error']}" if "error" in f else
+                                f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
+                                f"{f['windows_per_s']:.1f} windows/s" + _interleaved_note(f)))
+            for name, f in ts.get("xla_opt_in", {}).items():
+                lines.append(f"  {'':12s} with {name}: "
                              + (f"failed: {f['error']}" if "error" in f else
                                 f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
                                 f"{f['windows_per_s']:.1f} windows/s" + _interleaved_note(f)))
