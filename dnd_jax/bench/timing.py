@@ -704,7 +704,7 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
             out["batch1_opt_in"] = {name: _measure_opt_in(rollout_fn(c), (body, inputs, init), bcfg, exe)
                                     for name, c in opt_in.items()}
         gpu_graphs = jax.default_backend() == "gpu"  # XLA's CUDA-graph options (elsewhere: no-ops)
-        if gpu_graphs:
+        if gpu_graphs and bcfg.variants:
             out.setdefault("batch1_opt_in", {})["cuda_graphs_concurrent"] = _measure_opt_in(
                 rollout_fn(cfg), (body, inputs, init), bcfg, exe, CONCURRENT_GRAPHS.options)
         cache: dict[int, tuple] = {}
