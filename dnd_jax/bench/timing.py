@@ -627,6 +627,11 @@ def _batched_route_toggle(cfg: R.RolloutConfig, args: Callable[[int], tuple], ro
     return {route + ("_fwd_bwd" if grad else ""): figs}
 
 
+def _timed_batches(rows: list[dict]) -> list[int]:
+    """The batch sizes over 1 of ``sweep``'s rows that were timed (not stopped or failed), in order."""
+    return [r["batch"] for r in rows if r.get("batch", 1) > 1 and "median_ms" in r]
+
+
 def _remat_flipped(remat: str) -> str:
     """The other of ``RolloutConfig.remat``'s two resolved values."""
     return "none" if remat == "quantities" else "quantities"
@@ -643,7 +648,7 @@ def _remat_toggle(cfg: R.RolloutConfig, one: tuple, args: Callable[[int], tuple]
     other = _remat_flipped(cfg.remat_resolved())
     flipped = cfg.replace(remat=other)
     out = {"remat": other, "batch1": _measure_opt_in(rollout_grad_fn(flipped), one, bcfg, default1), "batched": []}
-    big = [r["batch"] for r in rows if r.get("batch", 1) > 1 and "median_ms" in r]
+    big = _timed_batches(rows)
     if big:
         b = big[-1]
         out["batched"].append(_measure_opt_in_batch(batched(rollout_fn(flipped), True), args(b), b, bcfg,
@@ -724,7 +729,7 @@ def bench_rollout(bcfg: BenchConfig, mj_model, window, save: Callable[[dict], No
         if save is not None:  # what is done, should the opt-in take the process down
             save(out)
         toggle = _batched_route_toggle(cfg, args, out["batched"]["fwd"], bcfg, defaults=fwd_exes)
-        timed = [r["batch"] for r in out["batched"]["fwd"] if r.get("batch", 1) > 1 and "median_ms" in r]
+        timed = _timed_batches(out["batched"]["fwd"])
         if gpu_graphs and timed:  # the largest batch timed, with the graphs' nodes in dependency order
             b = timed[-1]
             toggle["cuda_graphs_concurrent"] = [_measure_opt_in_batch(
@@ -1402,6 +1407,14 @@ def _batched_opt_in_lines(ro: dict) -> list[str]:
     return lines
 
 
+def _train_step_alt_line(label: str, f: dict) -> str:
+    """A line of the training step's same-run A/Bs: its figures (or its error) "with ``label``"."""
+    return (f"  {'':12s} with {label}: "
+            + (f"failed: {f['error']}" if "error" in f else
+               f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
+               f"{f['windows_per_s']:.1f} windows/s" + _interleaved_note(f)))
+
+
 def _batched_row(label: str, r: dict) -> str:
     """One row of the batched table."""
     return (f"  {label:18s} {r['batch']:6d} {r['compile_s']:9.1f} {r['median_ms']:10.3f} "
@@ -1561,21 +1574,12 @@ def _format_model(res: dict) -> str:
                          f"(compile {ts['compile_s']:.1f} s), {ts['windows_per_s']:.1f} windows/s "
                          "(the dynamics stage: DyNet + PD + rollout, fwd+bwd, Adam)")
             for name, f in ts.get("batch_route_opt_in", {}).items():
-                lines.append(f"  {'':12s} with the {name.removesuffix('_route')} route: "
-                             + (f"failed: {f['error']}" if "error" in f else
-                                f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
-                                f"{f['windows_per_s']:.1f} windows/s" + _interleaved_note(f)))
+                lines.append(_train_step_alt_line(f"the {name.removesuffix('_route')} route", f))
             for name, f in ts.get("xla_opt_in", {}).items():
-                lines.append(f"  {'':12s} with {name}: "
-                             + (f"failed: {f['error']}" if "error" in f else
-                                f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
-                                f"{f['windows_per_s']:.1f} windows/s" + _interleaved_note(f)))
+                lines.append(_train_step_alt_line(name, f))
             rf = ts.get("remat_flipped")
             if rf:
-                lines.append(f"  {'':12s} with remat {rf['remat']}: "
-                             + (f"failed: {rf['error']}" if "error" in rf else
-                                f"{rf['median_ms']:9.3f} ms per step (compile {rf['compile_s']:.1f} s), "
-                                f"{rf['windows_per_s']:.1f} windows/s" + _interleaved_note(rf)))
+                lines.append(_train_step_alt_line(f"remat {rf['remat']}", rf))
         inf = model.get("infer", {})
         if "skipped" in inf:
             lines.append(f"  infer        {inf['skipped']}")
