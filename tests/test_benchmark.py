@@ -37,6 +37,7 @@ def test_json_has_every_figure(result):
     for k in ("date", "device", "jax", "jaxlib", "mujoco", "mujoco_mjx", "platform_version",
               "host_cpu_count", "compilation_cache"):
         assert k in env, k
+    assert "unfinished" not in js and set(js["host_speed"]) == {"start", "end"}  # the run's last write
     ro = js["rollout"]
     assert ro["dtype"] == "float64" and ro["T"] == 4
     for fig in (ro["batch1"]["fwd"], ro["batch1"]["fwd_bwd"], ro["batch1_no_qp"]["fwd"]):
@@ -477,7 +478,8 @@ def test_batch1_variants_can_be_left_out(monkeypatch):
 
 def test_a_run_cut_short_keeps_its_finished_model_stages(monkeypatch):
     """The model section is checkpointed stage by stage (a GPU command that hits its time limit
-    in ``infer`` still leaves the backbone's, DyNet's and the window's figures in the JSON)."""
+    in ``infer`` still leaves the backbone's, DyNet's and the window's figures in the JSON), and
+    such a file says, in the JSON and in its table, that its run did not finish."""
     class Cut(Exception):
         pass
 
@@ -493,3 +495,7 @@ def test_a_run_cut_short_keeps_its_finished_model_stages(monkeypatch):
     last = saved[-1]["model"]
     assert "median_ms" in last["backbone"]["batch1"]["fwd"] and "median_ms" in last["dynet_pd"]["batch1"]["fwd"]
     assert last["forward_window"] == {"batch1": "window figures"}
+    assert all(r["unfinished"] == timing.UNFINISHED for r in saved)
+    assert "end" not in saved[-1]["host_speed"]
+    saved[-1]["model"] = {"skipped": "the table's model part is not what this checks"}
+    assert f"NOTE: {timing.UNFINISHED}" in timing.format_table(saved[-1])

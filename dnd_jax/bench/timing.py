@@ -1324,15 +1324,21 @@ def host_speed(n: int = 200) -> dict:
     return {"python_us": 1e6 * float(np.median(py)), "dispatch_us": 1e6 * float(np.median(disp)), "n": n}
 
 
+UNFINISHED = ("a checkpoint of a run that had not finished when it was written (cut short, or still "
+              "running): the sections after the last one here, and host_speed's end, are missing")
+
+
 def run(bcfg: BenchConfig, log: Callable[[str], None] = print,
         checkpoint: Callable[[dict], None] | None = None) -> dict:
     """Everything: environment, one-step cost, our rollout, the peers, the networks.
 
     ``checkpoint(result)`` is called after each section with what is done so far (the CLI
-    writes the JSON each time, so a long run that dies keeps its finished sections)."""
+    writes the JSON each time, so a long run that dies keeps its finished sections); each such
+    result carries ``"unfinished"`` (``UNFINISHED``), which the returned one does not, so a file
+    left by a run that was cut short says so."""
     result: dict = {"environment": environment(), "config": dataclasses.asdict(bcfg),
                     "host_speed": {"start": host_speed()}}
-    save = checkpoint or (lambda r: None)
+    save = (lambda r: checkpoint({**r, "unfinished": UNFINISHED})) if checkpoint else (lambda r: None)
     if bcfg.rollout:
         mj_model = template_mj_model()
         log(f"workload: stance window, T = {bcfg.T}")
@@ -1434,6 +1440,8 @@ def format_table(res: dict) -> str:
         figs = lambda key: " / ".join(f"{hs[w][key]:.0f}" for w in whens)  # noqa: E731
         head += (f"\nhost speed ({' / '.join(whens)}): Python workload {figs('python_us')} µs, "
                  f"trivial jitted call {figs('dispatch_us')} µs")
+    if "unfinished" in res:
+        head += f"\nNOTE: {res['unfinished']}"
     if "skipped" in ro:
         return "\n".join([head, "", f"rollout and peers: {ro['skipped']}", _format_model(res), _format_profiles(res)])
     lines = [head, "", f"{'rollout, batch 1':34s} {'compile s':>9s} {'median ms':>9s} {'p90 ms':>9s} {'host ms':>9s}"]
@@ -1596,7 +1604,7 @@ def _format_model(res: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["BenchConfig", "CONFIGS", "DTYPES", "PEER_NAMES", "Timing", "batch_windows", "bench_model",
+__all__ = ["BenchConfig", "CONFIGS", "DTYPES", "PEER_NAMES", "Timing", "UNFINISHED", "batch_windows", "bench_model",
            "bench_step_parts", "template_mj_model",
            "bench_peers", "bench_rollout", "bench_train_step", "batched", "environment", "format_table", "measure",
            "one_step_cost", "peak_device_memory", "rollout_fn", "rollout_grad_fn", "run",
