@@ -47,7 +47,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=None, help=f"timed calls per figure at most ({d.repeats})")
     p.add_argument("--budget-s", type=float, default=None, help=f"seconds per figure at most ({d.budget_s})")
     p.add_argument("--peers", type=_names, default=None, help=f"subset of {','.join(timing.PEER_NAMES)}")
-    p.add_argument("--no-model", action="store_true", help="skip the networks and infer")
+    p.add_argument("--no-model", action="store_true", help="skip the networks, infer and the training step")
+    p.add_argument("--no-networks", action="store_true", help="skip the backbone, DyNet + PD, the model window "
+                   "and infer, but not the training step (with --no-rollout: the training step alone)")
     p.add_argument("--no-rollout", action="store_true", help="skip the rollout, its parts and the peers "
                    "(the networks and infer only)")
     p.add_argument("--no-grad", action="store_true", help="skip fwd+bwd of the rollout")
@@ -80,6 +82,8 @@ def bench_config(args: argparse.Namespace) -> timing.BenchConfig:
                                      window_opt_ins=args.window_opt_ins).items() if v is not None}
     if args.no_model:
         changes["model"] = False
+    if args.no_networks:
+        changes["networks"] = False
     if args.no_rollout:
         changes["rollout"] = False
     if args.no_grad:

@@ -411,6 +411,37 @@ def test_sections_can_be_left_out():
     json.dumps(res)
 
 
+def test_the_training_step_can_be_timed_alone(monkeypatch):
+    """``--no-rollout --no-networks``: the model section times the training step and nothing
+    before it — the backbone, DyNet + PD, the window and ``infer`` are not run and say so in the
+    JSON and the table (``bench_train_step`` stubbed: what is checked is which stages run)."""
+    flags = benchmark.bench_config(benchmark.parse_args(["--no-rollout", "--no-networks"]))
+    assert not flags.networks and not flags.rollout and flags.model and flags.train_batch == 32
+    assert timing.BenchConfig().networks  # the default times them
+
+    def not_run(*a, **k):
+        raise AssertionError("a stage before the training step was run")
+
+    monkeypatch.setattr(timing, "_stage", not_run)
+    monkeypatch.setattr(timing, "_bench_full_model", not_run)
+    fig = {"median_ms": 12.5, "p90_ms": 13.0, "compile_s": 1.0, "batch": 2, "windows_per_s": 160.0}
+    asked = []
+    monkeypatch.setattr(timing, "bench_train_step", lambda bcfg: asked.append(bcfg.train_batch) or dict(fig))
+    saved = []
+    res = timing.run(flags.replace(train_batch=2), log=lambda s: None,
+                     checkpoint=lambda r: saved.append(json.loads(json.dumps(r))))
+    assert asked == [2] and res["model"]["train_step"] == fig
+    for name in ("backbone", "dynet_pd", "forward_window", "infer"):
+        assert res["model"][name] == {"skipped": "not requested (networks=False)"}, name
+    assert "train_step" not in saved[-1]["model"]  # checkpointed before the step (a cut run says so)
+    table = timing.format_table(res)
+    assert "train step      12.500 ms per step of 2 windows" in table
+    assert "forward_window not requested (networks=False)" in table and "infer        not requested" in table
+    # without --no-networks, those stages do run
+    with pytest.raises(AssertionError, match="before the training step"):
+        timing.run(flags.replace(networks=True, train_batch=2), log=lambda s: None)
+
+
 def test_host_speed_times_its_workload(monkeypatch):
     """``host_speed``'s Python figure is the time of ``_python_work``: with the workload made
     ten times longer the figure grows by far more than this machine's noise; and a count of

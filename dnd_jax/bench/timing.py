@@ -102,6 +102,9 @@ class BenchConfig:
     peers: tuple = PEER_NAMES         # which peers to run
     peer_repeats: int = 10            # timed windows per peer, at most (same budget rule)
     model: bool = True                # time the networks and infer (guarded: may be skipped)
+    networks: bool = True             # within the model section: the backbone, DyNet + PD, the
+                                      # window and infer (False: the training step alone, one
+                                      # short device call)
     rollout: bool = True              # time the rollout, its parts and the peers (False: the model only)
     breakdown: bool = True            # time one step's parts apart (dynamics quantities, the QP)
     variants: bool = True             # time batch 1 again with each speed setting undone and with
@@ -968,9 +971,17 @@ def _missing(*modules) -> str | None:
 
 def bench_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda part: None) -> dict:
     """The backbone, DyNet + PD controller (``dnd_jax.nets``) and, once ``dnd_jax.model`` /
-    ``dnd_jax.infer`` exist, the whole window and ``infer``; each skipped with its reason.
+    ``dnd_jax.infer`` exist, the whole window and ``infer``; each skipped with its reason
+    (``networks=False``: all four, not requested); then the training step (``train_batch``).
     ``save(part)`` is called with what is done after each stage (a run cut short keeps them)."""
     res: dict = {"config": bcfg.config}
+    if not bcfg.networks:
+        for name in ("backbone", "dynet_pd", "forward_window", "infer"):
+            res[name] = {"skipped": "not requested (networks=False)"}
+        if bcfg.train_batch:
+            save(res)
+            res["train_step"] = bench_train_step(bcfg)
+        return res
     try:
         from dnd_jax import nets
     except ImportError as e:
