@@ -228,10 +228,20 @@ def _spec(tree) -> _Spec:
     return _Spec(treedef, tuple(x.shape for x in leaves), tuple(np.dtype(x.dtype) for x in leaves))
 
 
-@jax.jit
-def _concat_on_device(leaves):
+def _ravel_concat(leaves):
     """The leaves raveled into one vector of their common dtype (``_Spec.unpack`` undoes it)."""
     return jnp.concatenate([jnp.ravel(x).astype(jnp.result_type(*leaves)) for x in leaves])
+
+
+_concat_on_device = jax.jit(_ravel_concat)  # as a call of its own: the parameters, once per params object
+
+
+class _Carry(NamedTuple):
+    """The physical state (``rollout.RolloutState``) carried from one call of a ``_Step`` into
+    the next, packed: one vector on the device and the static spec that unpacks it."""
+
+    flat: Any     # (N,) on the device: the state's leaves raveled in order (``_ravel_concat``)
+    spec: _Spec
 
 
 class _Step(NamedTuple):
@@ -239,8 +249,9 @@ class _Step(NamedTuple):
 
     ``tree(params, state, *inputs) → (state, WindowOutputs (n, win, ...))`` is only traced
     (inside ``packed``, and by ``jax.eval_shape`` for the layout); ``packed(flat_params,
-    params_spec, inputs_spec, state, buf) → (state, flat)`` is what runs: flat (N,)
-    float32, the ``MOTION_OUTPUTS`` raveled in order.
+    params_spec, inputs_spec, state_spec, flat_state, buf) → (flat_state, flat)`` is what runs:
+    flat (N,) float32, the ``MOTION_OUTPUTS`` raveled in order; the carried state in and out as
+    one vector each (``_Carry``).
 
     Why packed: on a GPU a compiled call's host cost grows with its count of argument arrays
     (each is checked, held and given a usage event), and the model's 90 parameter leaves were
@@ -251,11 +262,12 @@ class _Step(NamedTuple):
     buffer in one transfer: the uint8 crops raveled, then the bytes of the float inputs (boxes,
     K, the first-window flag; q_kin and β in the motion-only mode) as one float32 vector
     (``_pack_inputs``; the crops' 4-D array cost 0.2 ms more to put than the same bytes flat,
-    the H100's host, benchmarks/NOTES.md)."""
+    the H100's host, benchmarks/NOTES.md). The carried state (5 arrays) likewise goes in and
+    comes out as one vector: 3 arguments and 2 results per call, where they were 7 and 6."""
 
     tree: Callable
     packed: Callable
-    layouts: dict        # the layout per shapes and dtypes of the arguments after params
+    layouts: dict        # per state spec and input shapes and dtypes: (the output layout, the out state's spec)
     params_cache: list   # [(the params' leaves, flat, spec)], the last few params objects
 
     def _flat_params(self, params, leaves):
@@ -266,23 +278,27 @@ class _Step(NamedTuple):
         self.params_cache[:] = [(leaves, flat, spec)] + self.params_cache[:1]
         return flat, spec
 
-    def __call__(self, params, leaves, state, *inputs):
+    def __call__(self, params, leaves, carry: _Carry, *inputs):
         """params and their leaves (``jax.tree_util.tree_leaves(params)``, the caller's: one
-        flattening per ``infer`` call), inputs: the call's host arrays (sent as one uint8 buffer,
-        ``_pack_inputs``) → (state, flat (N,) on the device, layout: [(name, shape)] of flat's
+        flattening per ``infer`` call), carry: the state from the last call (or
+        ``_blank_state_on_device``), inputs: the call's host arrays (sent as one uint8 buffer,
+        ``_pack_inputs``) → (carry, flat (N,) on the device, layout: [(name, shape)] of flat's
         pieces)."""
         arrays = [np.asarray(x) for x in inputs]
-        key = tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves((state, arrays)))
+        key = (carry.spec, tuple((x.shape, x.dtype) for x in arrays))
         if key not in self.layouts:  # eval_shape costs ≈ 0.7 ms of host time a call (the CPU): once
-            out = jax.eval_shape(self.tree, params, state, *arrays)[1]
-            self.layouts[key] = [(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()]
+            state = jax.tree_util.tree_unflatten(
+                carry.spec.treedef, [jax.ShapeDtypeStruct(s, d) for s, d in zip(carry.spec.shapes, carry.spec.dtypes)])
+            new_state, out = jax.eval_shape(self.tree, params, state, *arrays)
+            self.layouts[key] = ([(name, f(out).shape) for name, f in MOTION_OUTPUTS.items()], _spec(new_state))
+        layout, out_spec = self.layouts[key]
         flat_params, params_spec = self._flat_params(params, leaves)
         buf, inputs_spec = _pack_inputs(arrays)
         # The NumPy buffer straight into the jit: its C++ dispatch copies it to the device, where
         # ``jax.device_put`` first took ≈ 0.15 ms of Python (the 2-core CPU; −0.4 to −0.75 ms per
         # call with the rest of the host trim, the H100 host, benchmarks/NOTES.md).
-        state, flat = self.packed(flat_params, params_spec, inputs_spec, state, buf)
-        return state, flat, self.layouts[key]
+        flat_state, flat = self.packed(flat_params, params_spec, inputs_spec, carry.spec, carry.flat, buf)
+        return _Carry(flat_state, out_spec), flat, layout
 
 
 def _pack_inputs(arrays) -> tuple[np.ndarray, tuple]:
@@ -321,11 +337,13 @@ def _make_step(fn) -> _Step:
     ``STEP_COMPILER_OPTIONS``."""
     tree = jax.jit(fn)
 
-    def packed(flat_params, params_spec, inputs_spec, state, buf):
-        state, out = tree(params_spec.unpack(flat_params), state, *_unpack_inputs(buf, inputs_spec))
-        return state, jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()])
+    def packed(flat_params, params_spec, inputs_spec, state_spec, flat_state, buf):
+        state, out = tree(params_spec.unpack(flat_params), state_spec.unpack(flat_state),
+                          *_unpack_inputs(buf, inputs_spec))
+        return (_ravel_concat(jax.tree_util.tree_leaves(state)),
+                jnp.concatenate([jnp.ravel(f(out)).astype(jnp.float32) for f in MOTION_OUTPUTS.values()]))
 
-    return _Step(tree, jax.jit(packed, static_argnums=(1, 2), compiler_options=STEP_COMPILER_OPTIONS), {}, [])
+    return _Step(tree, jax.jit(packed, static_argnums=(1, 2, 3), compiler_options=STEP_COMPILER_OPTIONS), {}, [])
 
 
 def _unpack(flat: np.ndarray, layout) -> dict[str, np.ndarray]:
@@ -361,11 +379,14 @@ def _clip_step_motion(cfg: model_lib.ModelConfig) -> _Step:
 
 
 @functools.lru_cache(maxsize=1)
-def _blank_state_on_device():
-    """The first window's placeholder carry, on the device like the carried states that follow
-    (the same jit cache entry for every window). Made once per process: its transfer cost
-    ≈ 0.3 ms per ``infer`` call on the H100's host (a profile), and device arrays are immutable."""
-    return jax.device_put(model_lib.blank_state())
+def _blank_state_on_device() -> _Carry:
+    """The first window's placeholder carry, packed and on the device like the carried states
+    that follow (the same jit cache entry for every window). Made once per process: its transfer
+    cost ≈ 0.3 ms per ``infer`` call on the H100's host (a profile), and device arrays are
+    immutable."""
+    state = model_lib.blank_state()
+    leaves = jax.tree_util.tree_leaves(state)
+    return _Carry(jax.device_put(np.concatenate([np.ravel(x) for x in leaves])), _spec(state))
 
 
 def _windows(x: np.ndarray, w0: int, n: int, win: int) -> np.ndarray:
@@ -424,20 +445,20 @@ def infer(video, params=None, *, fps: float | None = None, boxes=None, config: m
         step = _clip_step(config)
 
     if frontend == "mediapipe":
-        def run(w0, n, first, state):
-            return step(params, leaves, state, _windows(q_kin_all, w0, n, win), np.tile(betas, (n, 1)), first)
+        def run(w0, n, first, carry):
+            return step(params, leaves, carry, _windows(q_kin_all, w0, n, win), np.tile(betas, (n, 1)), first)
     else:
         boxes32, K32 = boxes3.astype(np.float32), K.astype(np.float32)
 
-        def run(w0, n, first, state):
-            return step(params, leaves, state, _windows(crops_all, w0, n, win), _windows(boxes32, w0, n, win), K32, first)
+        def run(w0, n, first, carry):
+            return step(params, leaves, carry, _windows(crops_all, w0, n, win), _windows(boxes32, w0, n, win), K32, first)
     return _run_windows(run, T, win, valid, model_fps, progress)
 
 
 def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Motion:
-    """Roll ``run(first window, windows, first, state) → (state, flat, layout)`` (``_Step``)
+    """Roll ``run(first window, windows, first, carry) → (carry, flat, layout)`` (``_Step``)
     over the clip's windows in ``clip_chunks``; → Motion."""
-    state = _blank_state_on_device()
+    carry = _blank_state_on_device()
     flats, layouts = [], []
     n_windows = -(-T // win)
     bar = None
@@ -446,7 +467,7 @@ def _run_windows(run, T: int, win: int, valid, fps: float, progress: bool) -> Mo
 
         bar = tqdm(total=n_windows, desc="windows", unit="win")
     for w0, n in clip_chunks(n_windows):
-        state, flat, layout = run(w0, n, np.asarray(w0 == 0), state)
+        carry, flat, layout = run(w0, n, np.asarray(w0 == 0), carry)
         flats.append(flat)  # left on the device: the calls are dispatched without waiting
         layouts.append(layout)
         if bar is not None:
@@ -495,6 +516,6 @@ def infer_motion(q_kin, betas, params=None, *, fps: float = 30.0, config: model_
     win = config.window
     T = q_kin.shape[0]
 
-    def run(w0, n, first, state):
-        return step(params, leaves, state, _windows(q_kin, w0, n, win), np.tile(betas, (n, 1)), first)
+    def run(w0, n, first, carry):
+        return step(params, leaves, carry, _windows(q_kin, w0, n, win), np.tile(betas, (n, 1)), first)
     return _run_windows(run, T, win, np.ones(T, bool), model_fps, progress)

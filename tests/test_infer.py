@@ -284,6 +284,31 @@ def test_a_calls_inputs_round_trip_exactly_through_one_buffer():
         np.testing.assert_array_equal(np.asarray(y), x, err_msg=str(i))
 
 
+def test_the_carried_state_is_the_steps_own_final_state():
+    """The state one call hands the next (``_Carry``: one packed vector on the device) unpacks
+    to exactly the final state the step's tree returns, leaf by leaf in shape and dtype; and a
+    call from that carry gives the tree's motion from that state (the second window of a clip)."""
+    gt = np.load(SAMPLE / "walk_sample_gt.npz")
+    win = CFG.window
+    q, betas = gt["q_cam"][:2 * win].astype(np.float32).reshape(2, win, -1), gt["betas"][None].astype(np.float32)
+    with jax.enable_x64(False):
+        params = _params()
+        leaves = jax.tree_util.tree_leaves(params)
+        step = _clip_step_motion(CFG)
+        carry, _, _ = step(params, leaves, infer_mod._blank_state_on_device(), q[:1], betas, np.asarray(True))
+        carry2, flat2, layout = step(params, leaves, carry, q[1:], betas, np.asarray(False))
+        state, _ = step.tree(params, model_lib.blank_state(), q[:1], betas, np.asarray(True))
+        state2, out2 = step.tree(params, state, q[1:], betas, np.asarray(False))
+    for want, got in ((state, carry), (state2, carry2)):
+        back = got.spec.unpack(np.asarray(got.flat))
+        for name in ("q", "qd", "q_trans", "qd_trans", "R_cam"):
+            x, y = getattr(want, name), getattr(back, name)
+            assert y.shape == x.shape and y.dtype == x.dtype, name
+            np.testing.assert_array_equal(y, np.asarray(x), err_msg=name)
+    q2 = infer_mod._unpack(np.asarray(flat2), layout)["q"]
+    np.testing.assert_array_equal(q2, np.asarray(out2.rollout.q))
+
+
 def test_params_are_packed_once_per_params_object(monkeypatch):
     """A second call with the same parameters reuses their packed vector; other parameter
     objects (here equal values in new arrays) are packed again, and give the same motion."""
