@@ -975,17 +975,27 @@ def bench_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda part: N
     (``networks=False``: all four, not requested); then the training step (``train_batch``).
     ``save(part)`` is called with what is done after each stage (a run cut short keeps them)."""
     res: dict = {"config": bcfg.config}
-    if not bcfg.networks:
+    if bcfg.networks:
+        missing = _bench_networks(bcfg, res, save)
+        if missing:
+            return {"skipped": missing}
+    else:
         for name in ("backbone", "dynet_pd", "forward_window", "infer"):
             res[name] = {"skipped": "not requested (networks=False)"}
-        if bcfg.train_batch:
-            save(res)
-            res["train_step"] = bench_train_step(bcfg)
-        return res
+    if bcfg.train_batch:
+        save(res)
+        res["train_step"] = bench_train_step(bcfg)
+    return res
+
+
+def _bench_networks(bcfg: BenchConfig, res: dict, save: Callable[[dict], None]) -> str | None:
+    """``bench_model``'s stages before the training step, into ``res``: the backbone, DyNet +
+    PD, the window and ``infer`` (``save(res)`` after each).  → None, or why the networks
+    cannot be timed (``dnd_jax.nets`` missing)."""
     try:
         from dnd_jax import nets
     except ImportError as e:
-        return {"skipped": f"networks not available: {e}"}
+        return f"networks not available: {e}"
     dtype = DTYPES[bcfg.dtype]
     T = bcfg.T
     netcfg = getattr(nets.NetConfig, bcfg.config)(dtype=bcfg.dtype)
@@ -1031,10 +1041,7 @@ def bench_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda part: N
         save(res)
     res["forward_window"], res["infer"] = _bench_full_model(
         bcfg, save=lambda fw: save({**res, "forward_window": fw}))
-    if bcfg.train_batch:
-        save(res)
-        res["train_step"] = bench_train_step(bcfg)
-    return res
+    return None
 
 
 SAMPLE_GT = Path(__file__).resolve().parent.parent / "assets" / "sample" / "walk_sample_gt.npz"
