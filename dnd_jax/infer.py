@@ -32,6 +32,7 @@ import numpy as np
 
 from dnd_jax import checkpoint as ckpt_lib
 from dnd_jax import model as model_lib
+from dnd_jax import xla_options
 from dnd_jax.motion import Motion
 from dnd_jax.nets.backbone import crop_affine
 
@@ -323,13 +324,11 @@ def _unpack_inputs(buf, inputs_spec) -> list:
     return [next(images) if is_image else next(rest) for is_image in order]
 
 
-# XLA options of the compiled step. On a GPU, XLA records runs of kernels into CUDA graphs, by
-# default with the nodes in its latency-hiding scheduler's order; CONCURRENT gives each node the
-# data dependencies it has instead, so independent kernels (many, in a batch-1 step of small
-# ones) may overlap on the device. H200, 2026-12-24, same process alternated (benchmarks/NOTES.md):
-# the one-window infer 5.19 against 5.54 ms, the model window 3.66 against 3.96 ms; the motion
-# identical. Other backends ignore the option.
-STEP_COMPILER_OPTIONS = {"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
+# XLA options of the compiled step: the CUDA graphs' nodes in data-dependency order
+# (``xla_options``). H200, 2026-12-24, same process alternated (benchmarks/NOTES.md): the
+# one-window infer 5.19 against 5.54 ms, the model window 3.66 against 3.96 ms; the motion
+# identical.
+STEP_COMPILER_OPTIONS = xla_options.CUDA_GRAPHS_CONCURRENT
 
 
 def _make_step(fn) -> _Step:

@@ -61,6 +61,7 @@ from dnd_jax import body as body_lib
 from dnd_jax import constants as C
 from dnd_jax import model as model_lib
 from dnd_jax import rollout
+from dnd_jax import xla_options
 from dnd_jax.data import augment
 from dnd_jax.rotations import euler_to_matrix
 
@@ -224,8 +225,23 @@ def make_mesh() -> Mesh:
     return Mesh(np.asarray(jax.devices()), ("data",))
 
 
+# XLA options of the compiled training step: the CUDA graphs' nodes in data-dependency order
+# (``xla_options``). H200, 2026-12-24, the benchmark's step of 32 windows, 10 calls each
+# alternated (benchmarks/NOTES.md): 12.93 against 15.89 ms (×0.814). The CPU ignores it.
+STEP_COMPILER_OPTIONS = xla_options.CUDA_GRAPHS_CONCURRENT
+
+
 def make_train_step(cfg: model_lib.ModelConfig, tc: TrainConfig, opt):
-    """jit(params, opt_state, batch, key) → (params, opt_state, loss, terms). Batch (B, ...)."""
+    """jit(params, opt_state, batch, key) → (params, opt_state, loss, terms), batch (B, ...):
+    ``train_step_fn`` compiled with ``STEP_COMPILER_OPTIONS``, the parameters and optimiser
+    state donated."""
+    return jax.jit(train_step_fn(cfg, tc, opt), donate_argnums=(0, 1), compiler_options=STEP_COMPILER_OPTIONS)
+
+
+def train_step_fn(cfg: model_lib.ModelConfig, tc: TrainConfig, opt):
+    """The training step before its ``jit``: (params, opt_state, batch, key) → (params,
+    opt_state, loss, terms). For a caller that compiles it itself (the benchmark: ``jit`` takes
+    XLA's options at the top level only)."""
 
     def batch_loss(params, batch, key):
         keys = jax.random.split(key, batch["q_cam"].shape[0])
@@ -237,7 +253,7 @@ def make_train_step(cfg: model_lib.ModelConfig, tc: TrainConfig, opt):
         params, opt_state, finite = finite_update(opt, grads, opt_state, params)
         return params, opt_state, loss, terms | {"finite": finite.astype(loss.dtype)}
 
-    return jax.jit(step, donate_argnums=(0, 1))
+    return step
 
 
 def make_eval_step(cfg: model_lib.ModelConfig, tc: TrainConfig):

@@ -67,6 +67,9 @@ def test_json_has_every_figure(result):
     # The dynamics stage's training step as experiments.train compiles it, on 2 windows.
     ts = model["train_step"]
     assert ts["batch"] == 2 and ts["T"] == 4 and ts["compile_s"] > 0
+    from dnd_jax.train import STEP_COMPILER_OPTIONS as TRAIN_OPTIONS
+
+    assert ts["step_compiler_options"] == TRAIN_OPTIONS
     assert ts["windows_per_s"] == pytest.approx(2 / (ts["median_ms"] / 1e3))
     if jax.default_backend() == "cpu":  # the CPU's batch route (the tree) beside the other one
         assert "median_ms" in ts["batch_route_opt_in"]["cholesky_route"]
@@ -96,6 +99,7 @@ def test_json_has_every_figure(result):
     assert ("cuda_graphs_concurrent" in ro.get("batch1_opt_in", {})) == gpu
     assert ("cuda_graphs_concurrent" in ro.get("batched_opt_in", {})) == gpu
     assert ("xla_opt_in" in ts) == gpu
+    assert "(XLA options: xla_gpu_command_buffer_scheduling_mode = CONCURRENT)" in table  # the step's
     if "skipped" not in model["forward_window"]:  # every window opt-in, XLA's options among them
         for name in ("horn_kabsch", "ik_by_joint", "flax_gru", "gpu_unroll_16", "no_cuda_graphs",
                      "cuda_graphs_fusions_only", "cuda_graph_min_100", "cuda_graphs_concurrent"):

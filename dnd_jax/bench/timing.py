@@ -22,8 +22,9 @@ Method
   world joints and root trajectory) with respect to every input leaf of the window.
 - **Training step** (``bench_train_step``, ``train_batch`` windows): the step
   ``experiments.train`` compiles for its dynamics stage (``train.make_train_step``: noisy
-  q_kin, DyNet + PD, the rollout in training mode, the losses, their gradient, Adam), on
-  windows cut from the shipped sample clip; its compile is what a training run waits for first.
+  q_kin, DyNet + PD, the rollout in training mode, the losses, their gradient, Adam; with its
+  XLA options), on windows cut from the shipped sample clip; its compile is what a training
+  run waits for first.
 - **Peers** (``dnd_jax.bench.peers``, ``torch_peer``): after ours, in the same process on the
   CPU, on the same window; each is first checked against ours (or, for the paper's SOCP,
   against a direct cvxpy solve of the same problem) in ``check_dtype`` (float64), with the
@@ -72,6 +73,7 @@ import numpy as np
 from dnd_jax import body as B
 from dnd_jax import constants as C
 from dnd_jax import rollout as R
+from dnd_jax import xla_options
 from dnd_jax.rotations import euler_to_matrix, matrix_to_euler
 
 from dnd_jax.bench import peers
@@ -1072,10 +1074,13 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
     """The dynamics stage's training step as ``experiments.train`` compiles it
     (``train.make_train_step``: noisy q_kin → DyNet + PD → the rollout in training mode → the
     losses → their gradient → Adam), on ``bcfg.train_batch`` windows of the sample clip: compile
-    time and time per step (``measure``; its ``jit`` holds the step's own, so the donation of
-    the parameters does not apply and every timed call reuses the same ones), and the same with
+    time and time per step (``measure`` of ``train.train_step_fn`` with the step's XLA options,
+    ``train.STEP_COMPILER_OPTIONS``; without the step's own ``jit`` the donation of the
+    parameters does not apply and every timed call reuses the same ones), and the same with
     the batch solve route flipped (``batch_route_opt_in``, where ``_batched_route_setting``
-    acts on the step's batch).  → figures, or {"skipped": why}"""
+    acts on the step's batch), with the rollout's recomputation flipped (``remat_flipped``)
+    and, on a GPU, compiled with XLA's default options (``xla_opt_in.cuda_graphs_lhs``: the
+    CUDA graphs in the scheduler's order).  → figures, or {"skipped": why}"""
     try:
         from dnd_jax import model as M
         from dnd_jax import train as train_lib
@@ -1091,26 +1096,35 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         batch = {k: jnp.asarray(v, dtype) if v.dtype != bool else jnp.asarray(v)
                  for k, v in sample_train_batch(B, bcfg.T).items()}
         args = (params, opt.init(params), batch, jax.random.key(bcfg.seed))
-        out, step = measure(train_lib.make_train_step(mcfg, tc, opt), args, bcfg)
+        opts = train_lib.STEP_COMPILER_OPTIONS
+        out, step = measure(train_lib.train_step_fn(mcfg, tc, opt), args, bcfg, compiler_options=opts)
         _add_rates(out, B, bcfg.T)
         out["T"] = bcfg.T
+        out["step_compiler_options"] = dict(opts)
         # The same run's A/B of the batch solve route (``_batched_route_setting``): the step's
         # rollout gradient is batched, so the CPU's default (the tree) decides its compile too.
         setting = _batched_route_setting(M.rollout_config(mcfg, True), dtype)
         if setting is not None and B >= setting[3]:
             with _route_flipped(setting) as route:
-                alt, _ = _measure_opt_in_batch(train_lib.make_train_step(mcfg, tc, opt), args, B, bcfg, step)
+                alt, _ = _measure_opt_in_batch(train_lib.train_step_fn(mcfg, tc, opt), args, B, bcfg, step, opts)
             out["batch_route_opt_in"] = {route: alt}
         # and with the rollout's recomputation (``RolloutConfig.remat``) flipped
         other = _remat_flipped(M.rollout_config(mcfg, True).remat_resolved())
         flipped = mcfg.replace(rollout=mcfg.rollout.replace(remat=other))
-        alt, _ = _measure_opt_in_batch(train_lib.make_train_step(flipped, tc, opt), args, B, bcfg, step)
+        alt, _ = _measure_opt_in_batch(train_lib.train_step_fn(flipped, tc, opt), args, B, bcfg, step, opts)
         out["remat_flipped"] = {"remat": other, **alt}
-        if jax.default_backend() == "gpu":  # and with XLA's CUDA graphs in dependency order
-            alt, _ = _measure_opt_in_batch(train_lib.make_train_step(mcfg, tc, opt), args, B, bcfg, step,
-                                           CONCURRENT_GRAPHS.options)
-            out["xla_opt_in"] = {"cuda_graphs_concurrent": alt}
+        if jax.default_backend() == "gpu":  # and with XLA's defaults: the CUDA graphs in LHS order
+            alt, lhs = _measure_opt_in_batch(train_lib.train_step_fn(mcfg, tc, opt), args, B, bcfg, step)
+            if lhs is not None:  # the options reorder launches, not arithmetic: the same step
+                alt["max_abs_diff"] = _max_abs_leaf_diff(step(*args), lhs(*args))
+            out["xla_opt_in"] = {"cuda_graphs_lhs": alt}
     return out
+
+
+def _max_abs_leaf_diff(a, b) -> float:
+    """The largest |a − b| over two pytrees' leaves (same structure)."""
+    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)), initial=0.0))
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
 def _count(params) -> int:
@@ -1137,12 +1151,10 @@ class XLAOptions(NamedTuple):
     options: dict
 
 
-# XLA records a GPU program's runs of kernels into CUDA graphs, by default with the nodes in its
-# latency-hiding scheduler's order; CONCURRENT gives each node only its data dependencies, so
-# independent kernels may overlap (``infer``'s step compiles with it: ``infer.STEP_COMPILER_OPTIONS``).
-# Timed beside the default on a GPU: the window, the batch-1 and the largest batched rollout, and
-# the training step.
-CONCURRENT_GRAPHS = XLAOptions({"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"})
+# The CUDA graphs' nodes in data-dependency order (``dnd_jax.xla_options``; ``infer``'s and the
+# training step compile with it). Timed beside XLA's default on a GPU: the window, the batch-1
+# and the largest batched rollout.
+CONCURRENT_GRAPHS = XLAOptions(xla_options.CUDA_GRAPHS_CONCURRENT)
 
 # The window's same-run A/Bs: name → (module, its setting, the flipped value) or XLAOptions.
 WINDOW_OPT_INS = {
@@ -1599,6 +1611,9 @@ def _format_model(res: dict) -> str:
             lines.append(f"  {'train step':12s} {ts['median_ms']:9.3f} ms per step of {ts['batch']} windows "
                          f"(compile {ts['compile_s']:.1f} s), {ts['windows_per_s']:.1f} windows/s "
                          "(the dynamics stage: DyNet + PD + rollout, fwd+bwd, Adam)")
+            if ts.get("step_compiler_options"):  # runs before 2026-12-24 have none
+                opts = ", ".join(f"{k} = {v}" for k, v in ts["step_compiler_options"].items())
+                lines.append(f"  {'':12s} (XLA options: {opts})")
             for name, f in ts.get("batch_route_opt_in", {}).items():
                 lines.append(_train_step_alt_line(f"the {name.removesuffix('_route')} route", f))
             for name, f in ts.get("xla_opt_in", {}).items():
