@@ -3,7 +3,7 @@
 On a GPU, XLA records runs of kernels into CUDA graphs. By default a graph's nodes are chained in
 the order of XLA's latency-hiding scheduler (mode LHS). ``CUDA_GRAPHS_CONCURRENT`` gives each node
 only the data dependencies of its buffers, so independent small kernels may run side by side on
-the device. Other backends ignore the option, so the CPU's programs are unchanged.
+the device. Other backends do not read the option (the CPU's tests compile with it).
 
 Measured, same process, alternated calls (``benchmarks/NOTES.md``):
 
