@@ -1443,6 +1443,11 @@ def _batched_opt_in_lines(ro: dict) -> list[str]:
     return lines
 
 
+def _options_text(options: dict) -> str:
+    """XLA options as the table prints them: "name = value, …"."""
+    return ", ".join(f"{k} = {v}" for k, v in options.items())
+
+
 def _train_step_alt_line(label: str, f: dict) -> str:
     """A line of the training step's same-run A/Bs: its figures (or its error) "with ``label``"."""
     return (f"  {'':12s} with {label}: "
@@ -1612,8 +1617,7 @@ def _format_model(res: dict) -> str:
                          f"(compile {ts['compile_s']:.1f} s), {ts['windows_per_s']:.1f} windows/s "
                          "(the dynamics stage: DyNet + PD + rollout, fwd+bwd, Adam)")
             if ts.get("step_compiler_options"):  # runs before 2026-12-24 have none
-                opts = ", ".join(f"{k} = {v}" for k, v in ts["step_compiler_options"].items())
-                lines.append(f"  {'':12s} (XLA options: {opts})")
+                lines.append(f"  {'':12s} (XLA options: {_options_text(ts['step_compiler_options'])})")
             for name, f in ts.get("batch_route_opt_in", {}).items():
                 lines.append(_train_step_alt_line(f"the {name.removesuffix('_route')} route", f))
             for name, f in ts.get("xla_opt_in", {}).items():
@@ -1628,8 +1632,7 @@ def _format_model(res: dict) -> str:
             lines.append(f"  {'infer':12s} {inf['median_ms']:9.3f} ms per {inf['video'][0]}-frame video "
                          f"{inf['video'][1]}×{inf['video'][2]} (first call {inf['first_call_s']:.1f} s)")
             if inf.get("step_compiler_options"):  # runs before 2026-12-24 have none
-                opts = ", ".join(f"{k} = {v}" for k, v in inf["step_compiler_options"].items())
-                lines.append(f"  {'':12s} its step compiled with {opts}")
+                lines.append(f"  {'':12s} its step compiled with {_options_text(inf['step_compiler_options'])}")
             lv = inf.get("long_video")
             if lv:
                 lines.append(f"  {'':12s} {lv['per_window_ms']:9.3f} ms per window of a {lv['video'][0]}-frame video "
