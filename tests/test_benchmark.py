@@ -446,6 +446,23 @@ def test_the_training_step_can_be_timed_alone(monkeypatch):
         timing.run(flags.replace(networks=True, train_batch=2), log=lambda s: None)
 
 
+def test_the_lhs_step_reports_its_output_difference_beside_the_defaults_own():
+    """The training step's XLA-default A/B (GPU only) records the largest |Δ| of its output from
+    the shipped step's and the shipped step's own from one call to the next (a GPU's gradient
+    sums are in no fixed order): ``_max_abs_leaf_diff`` is the max over every leaf, and the
+    table prints both beside the timing."""
+    a = ({"w": np.array([[1.0, 2.0], [3.0, 4.0]])}, np.float32(0.5), [np.array([1, 2], np.int32)])
+    b = ({"w": np.array([[1.0, 2.5], [3.0, 4.0]])}, np.float32(0.25), [np.array([1, 5], np.int32)])
+    assert timing._max_abs_leaf_diff(a, b) == 3.0 and timing._max_abs_leaf_diff(a, a) == 0.0
+    f = {"median_ms": 16.7, "compile_s": 69.8, "windows_per_s": 1814.6, "batch": 32,
+         "max_abs_diff": 1.9e-4, "default_repeat_max_abs_diff": 4.7e-4}
+    line = timing._train_step_alt_line("cuda_graphs_lhs", f)
+    assert "with cuda_graphs_lhs:    16.700 ms per step" in line
+    assert "output max |Δ| from the default 0.00019 (the default's own, call to call: 0.00047)" in line
+    del f["default_repeat_max_abs_diff"]  # a run before the field: the difference alone
+    assert timing._train_step_alt_line("cuda_graphs_lhs", f).endswith("from the default 0.00019")
+
+
 def test_host_speed_times_its_workload(monkeypatch):
     """``host_speed``'s Python figure is the time of ``_python_work``: with the workload made
     ten times longer the figure grows by far more than this machine's noise; and a count of

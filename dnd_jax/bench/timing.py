@@ -1080,7 +1080,9 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
     the batch solve route flipped (``batch_route_opt_in``, where ``_batched_route_setting``
     acts on the step's batch), with the rollout's recomputation flipped (``remat_flipped``)
     and, on a GPU, compiled with XLA's default options (``xla_opt_in.cuda_graphs_lhs``: the
-    CUDA graphs in the scheduler's order).  → figures, or {"skipped": why}"""
+    CUDA graphs in the scheduler's order), with the largest difference of its output from the
+    shipped step's (``max_abs_diff``) beside the shipped step's own from one call to the next
+    (``default_repeat_max_abs_diff``).  → figures, or {"skipped": why}"""
     try:
         from dnd_jax import model as M
         from dnd_jax import train as train_lib
@@ -1115,8 +1117,12 @@ def bench_train_step(bcfg: BenchConfig) -> dict:
         out["remat_flipped"] = {"remat": other, **alt}
         if jax.default_backend() == "gpu":  # and with XLA's defaults: the CUDA graphs in LHS order
             alt, lhs = _measure_opt_in_batch(train_lib.train_step_fn(mcfg, tc, opt), args, B, bcfg, step)
-            if lhs is not None:  # the options reorder launches, not arithmetic: the same step
-                alt["max_abs_diff"] = _max_abs_leaf_diff(step(*args), lhs(*args))
+            if lhs is not None:  # the options reorder launches, not arithmetic: the same step, up
+                # to the step's own spread from call to call (a GPU's gradient sums are in no fixed
+                # order, and Adam's first update is ≈ lr·sign(g)), measured beside it
+                ref = step(*args)
+                alt["max_abs_diff"] = _max_abs_leaf_diff(ref, lhs(*args))
+                alt["default_repeat_max_abs_diff"] = _max_abs_leaf_diff(ref, step(*args))
             out["xla_opt_in"] = {"cuda_graphs_lhs": alt}
     return out
 
@@ -1449,11 +1455,18 @@ def _options_text(options: dict) -> str:
 
 
 def _train_step_alt_line(label: str, f: dict) -> str:
-    """A line of the training step's same-run A/Bs: its figures (or its error) "with ``label``"."""
-    return (f"  {'':12s} with {label}: "
+    """A line of the training step's same-run A/Bs: its figures (or its error) "with ``label``",
+    and where measured, the largest difference of its output from the default step's (beside the
+    default's own from one call to the next)."""
+    line = (f"  {'':12s} with {label}: "
             + (f"failed: {f['error']}" if "error" in f else
                f"{f['median_ms']:9.3f} ms per step (compile {f['compile_s']:.1f} s), "
                f"{f['windows_per_s']:.1f} windows/s" + _interleaved_note(f)))
+    if "max_abs_diff" in f:
+        line += f"; output max |Δ| from the default {f['max_abs_diff']:.2g}"
+        if "default_repeat_max_abs_diff" in f:  # older runs have none
+            line += f" (the default's own, call to call: {f['default_repeat_max_abs_diff']:.2g})"
+    return line
 
 
 def _batched_row(label: str, r: dict) -> str:
