@@ -62,6 +62,10 @@ def test_json_has_every_figure(result):
         from dnd_jax.infer import STEP_COMPILER_OPTIONS
 
         assert model["infer"]["step_compiler_options"] == STEP_COMPILER_OPTIONS
+        calls = model["infer"]["calls_ms"]  # every timed call, whose order statistics are the figures
+        assert len(calls) == model["infer"]["n"] and min(calls) == pytest.approx(model["infer"]["min_ms"])
+        assert float(np.median(calls)) == pytest.approx(model["infer"]["median_ms"])
+        assert "over %d calls; the median of the first" % len(calls) in timing.format_table(js)
         lv = model["infer"]["long_video"]
         assert lv["video"][0] == lv["windows"] * 4 and lv["per_window_ms"] == pytest.approx(lv["median_ms"] / lv["windows"])
     # The dynamics stage's training step as experiments.train compiles it, on 2 windows.
@@ -461,6 +465,18 @@ def test_the_lhs_step_reports_its_output_difference_beside_the_defaults_own():
     assert "output max |Δ| from the default 0.00019 (the default's own, call to call: 0.00047)" in line
     del f["default_repeat_max_abs_diff"]  # a run before the field: the difference alone
     assert timing._train_step_alt_line("cuda_graphs_lhs", f).endswith("from the default 0.00019")
+
+
+def test_time_calls_keeps_every_call_in_the_order_it_ran(monkeypatch):
+    """``Timing.calls_s`` is each timed call's duration in order: with a clock that advances by
+    a known, growing step per call, the calls are exactly those steps (warm-up excluded)."""
+    now = [0.0]
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: now[0])
+    durations = iter([9.0, 1.0, 2.0, 3.0, 5.0])  # the first is the warm-up's
+    tm = timing.time_calls(lambda: now.__setitem__(0, now[0] + next(durations)),
+                           repeats=4, min_repeats=4, budget_s=1e9, warmup=1)
+    assert tm.calls_s == (1.0, 2.0, 3.0, 5.0) and tm.n == 4
+    assert tm.median_s == 2.5 and tm.min_s == 1.0 and tm.p90_s == 5.0
 
 
 def test_host_speed_times_its_workload(monkeypatch):

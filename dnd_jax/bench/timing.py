@@ -271,13 +271,14 @@ def to_device(tree, dtype):
 
 @dataclasses.dataclass(frozen=True)
 class Timing:
-    """Seconds per call over ``n`` timed calls."""
+    """Seconds per call over ``n`` timed calls; ``calls_s``: each call's, in the order they ran."""
 
     median_s: float
     p90_s: float
     min_s: float
     mean_s: float
     n: int
+    calls_s: tuple = ()
 
     def to_dict(self) -> dict:
         return {"median_ms": self.median_s * 1e3, "p90_ms": self.p90_s * 1e3,
@@ -325,7 +326,8 @@ def time_interleaved(calls: dict[str, Callable[[], Any]], *, repeats: int, min_r
 def _timing_of(times: list[float]) -> Timing:
     s = sorted(times)
     p90 = s[min(len(s) - 1, int(np.ceil(0.9 * len(s))) - 1)]
-    return Timing(median_s=statistics.median(s), p90_s=p90, min_s=s[0], mean_s=statistics.fmean(s), n=len(s))
+    return Timing(median_s=statistics.median(s), p90_s=p90, min_s=s[0], mean_s=statistics.fmean(s), n=len(s),
+                  calls_s=tuple(times))
 
 
 def interleaved_ab(default: tuple[Callable, tuple], flipped: tuple[Callable, tuple], bcfg: BenchConfig) -> dict:
@@ -1268,8 +1270,12 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
                         warmup=bcfg.warmup)
         # The XLA options infer's step is compiled with (the window above has XLA's defaults).
+        # Every call's time in order too: the target's figure, whose median has moved 4.8 → 5.6 ms
+        # between two runs minutes apart on one host (NOTES item 1), so its spread and any drift
+        # within a run can be read.
         inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s,
-               "step_compiler_options": dict(STEP_COMPILER_OPTIONS), **tm.to_dict()}
+               "step_compiler_options": dict(STEP_COMPILER_OPTIONS), **tm.to_dict(),
+               "calls_ms": [t * 1e3 for t in tm.calls_s]}
         if bcfg.profile:
             inf["profile"] = prof.profile_calls(run)
         # A longer clip: its windows are chained (each starts from the last one's state) but
@@ -1644,6 +1650,12 @@ def _format_model(res: dict) -> str:
         elif "median_ms" in inf:
             lines.append(f"  {'infer':12s} {inf['median_ms']:9.3f} ms per {inf['video'][0]}-frame video "
                          f"{inf['video'][1]}×{inf['video'][2]} (first call {inf['first_call_s']:.1f} s)")
+            calls = inf.get("calls_ms")  # runs before 2026-12-24's last have none
+            if calls and len(calls) >= 2:
+                h = len(calls) // 2
+                lines.append(f"  {'':12s} p90 {inf['p90_ms']:.3f}, min {inf['min_ms']:.3f} ms over {len(calls)} calls; "
+                             f"the median of the first {h} calls {statistics.median(calls[:h]):.3f} ms, "
+                             f"of the last {len(calls) - h} {statistics.median(calls[h:]):.3f} ms")
             if inf.get("step_compiler_options"):  # runs before 2026-12-24 have none
                 lines.append(f"  {'':12s} its step compiled with {_options_text(inf['step_compiler_options'])}")
             lv = inf.get("long_video")
