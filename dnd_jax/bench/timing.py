@@ -1269,10 +1269,10 @@ def _bench_full_model(bcfg: BenchConfig, save: Callable[[dict], None] = lambda f
         first_s = time.perf_counter() - t0
         tm = time_calls(run, repeats=bcfg.repeats, min_repeats=bcfg.min_repeats, budget_s=bcfg.budget_s,
                         warmup=bcfg.warmup)
-        # The XLA options infer's step is compiled with (the window above has XLA's defaults).
-        # Every call's time in order too: the target's figure, whose median has moved 4.8 → 5.6 ms
-        # between two runs minutes apart on one host (NOTES item 1), so its spread and any drift
-        # within a run can be read.
+        # With the XLA options infer's step is compiled with (the window above has XLA's defaults),
+        # and every call's time in order: the target's figure, whose median moved 4.8 → 5.6 ms
+        # between two runs minutes apart on one host (NOTES item 1), so that its spread and any
+        # drift within a run can be read.
         inf = {"video": list(video.shape), "dtype": "float32", "first_call_s": first_s,
                "step_compiler_options": dict(STEP_COMPILER_OPTIONS), **tm.to_dict(),
                "calls_ms": [t * 1e3 for t in tm.calls_s]}
@@ -1650,7 +1650,7 @@ def _format_model(res: dict) -> str:
         elif "median_ms" in inf:
             lines.append(f"  {'infer':12s} {inf['median_ms']:9.3f} ms per {inf['video'][0]}-frame video "
                          f"{inf['video'][1]}×{inf['video'][2]} (first call {inf['first_call_s']:.1f} s)")
-            calls = inf.get("calls_ms")  # runs before 2026-12-24's last have none
+            calls = inf.get("calls_ms")  # older runs have none
             if calls and len(calls) >= 2:
                 h = len(calls) // 2
                 lines.append(f"  {'':12s} p90 {inf['p90_ms']:.3f}, min {inf['min_ms']:.3f} ms over {len(calls)} calls; "
