@@ -75,3 +75,45 @@ def test_describe_prefers_a_gpu_stream_to_the_per_module_line():
     s = {"calls": 1, "gap_us": 20.0, "host": {},
          "device": {"/device:GPU:0 XLA Modules": line(900.0), "/device:GPU:0 Stream #13(Compute)": line(400.0)}}
     assert "Stream #13" in profile.describe(s)[0]
+
+
+def _fake_trace(lines: dict, plane: str = "/device:GPU:0") -> SimpleNamespace:
+    """A ProfileData-shaped object: one device plane with {line name: [(name, start µs, µs)]}."""
+    us = 1000  # ns
+    ev = lambda n, a, d: SimpleNamespace(name=n, start_ns=a * us, duration_ns=d * us)  # noqa: E731
+    return SimpleNamespace(planes=[SimpleNamespace(name=plane, lines=[
+        SimpleNamespace(name=k, events=[ev(*e) for e in v]) for k, v in lines.items()])])
+
+
+def test_the_devices_streams_together_count_overlapping_kernels_once():
+    """A device's busy time is the time at least one of its streams runs a kernel: checked
+    against the same timeline counted microsecond by microsecond. XLA's per-module line, which
+    spans the kernels it runs, is not a stream and is left out."""
+    streams = {
+        "Stream #14(Compute)": [("a", 0, 10), ("b", 40, 30), ("a", 500, 10)],
+        "Stream #231(Compute)": [("c", 5, 20), ("d", 60, 30), ("c", 505, 10)],   # overlaps a, b
+        "Stream #232(Compute)": [("e", 62, 5), ("f", 200, 15)],                  # inside d; alone
+    }
+    trace = _fake_trace({**streams, "XLA Modules": [("jit_f", 0, 515)]})
+    grid = [False] * 600
+    for events in streams.values():
+        for _, a, d in events:
+            grid[a:a + d] = [True] * d
+    busy = sum(grid)
+    s = profile.summarise(trace, calls=2)
+    total = s["device_total"]["/device:GPU:0"]
+    assert total["streams"] == 3
+    assert total["busy_us_per_call"] == pytest.approx(busy / 2)
+    assert total["span_us_per_call"] == pytest.approx(515 / 2)
+    assert total["idle_us_per_call"] == pytest.approx((515 - busy) / 2)
+    # less than the streams' busy times added up, which count the overlaps twice
+    assert busy < sum(s["device"][f"/device:GPU:0 {k}"]["busy_us_per_call"] * 2 for k in streams)
+    text = profile.describe(s)
+    assert text[0].startswith("/device:GPU:0, its 3 streams together: busy") and f"{busy / 2:.0f} of 258" in text[0]
+    assert "Stream #14" in text[1] or "Stream #231" in text[1]  # then the busiest stream
+
+
+def test_a_trace_without_streams_has_no_device_total():
+    """A CPU trace (host threads only) and a device plane without stream lines give none."""
+    s = profile.summarise(_fake_trace({"XLA Ops": [("k", 0, 5)]}), calls=1)
+    assert s["device_total"] == {} and "XLA Ops" in next(iter(s["device"]))

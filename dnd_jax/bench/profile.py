@@ -8,6 +8,11 @@ every thunk and runtime step on the host's threads) and the trace is summarised,
   span per call, the largest kernels, and the idle **gaps** longer than ``GAP_US`` between one
   event and the next with the events either side — what the device waited for (the host
   enqueueing, a copy, a loop's trip to the host, a library call outside XLA's CUDA graphs);
+- per device, its streams together (``"device_total"``): the time any of its streams is busy
+  (the union of their events, so kernels that overlap on parallel streams count once) against
+  the span. XLA's CUDA graphs in data-dependency order (``infer``'s and the training step's
+  ``xla_options.CUDA_GRAPHS_CONCURRENT``) spread one call's kernels over dozens of streams, so
+  no one stream says whether the device or the host that feeds it is the bottleneck; this does;
 - per host thread: the largest events (on a CPU these are the kernels themselves; on a GPU,
   the runtime's launches, copies and waits). Python frames (``$file.py:N name``, the profiler's
   Python tracer) are left out: the benchmark's own harness would top every list.
@@ -58,14 +63,41 @@ def _device_line(events, calls: int, top: int) -> dict:
             "top": _table(events, calls, top), "largest_gaps": gaps[:top]}
 
 
+def _union_ns(events) -> float:
+    """Nanoseconds covered by at least one of the events (their intervals merged)."""
+    covered, end = 0.0, None
+    for e in sorted(events, key=lambda e: e.start_ns):
+        a, b = e.start_ns, e.start_ns + e.duration_ns
+        if end is None or a > end:
+            covered += b - a
+            end = b
+        elif b > end:
+            covered += b - end
+            end = b
+    return covered
+
+
+def _device_total(streams: dict, calls: int) -> dict:
+    """{stream line: its events} of one device → the device's busy time (``_union_ns``), span
+    and idle time per call, and its count of streams."""
+    events = [e for evs in streams.values() for e in evs]
+    busy = _union_ns(events) / 1e3
+    span = (max(e.start_ns + e.duration_ns for e in events) - min(e.start_ns for e in events)) / 1e3
+    return {"streams": len(streams), "busy_us_per_call": round(busy / calls, 2),
+            "span_us_per_call": round(span / calls, 2), "idle_us_per_call": round((span - busy) / calls, 2)}
+
+
 def summarise(data, calls: int, top: int = TOP) -> dict:
-    """A ``jax.profiler.ProfileData`` of ``calls`` calls → {"device": {line: …}, "host": {line: …}}."""
+    """A ``jax.profiler.ProfileData`` of ``calls`` calls → {"device": {line: …}, "device_total":
+    {device: …} (where its lines are streams), "host": {line: …}}."""
     device: dict[str, Any] = {}
+    device_total: dict[str, Any] = {}
     host: dict[str, Any] = {}
     for plane in data.planes:
         is_device = plane.name.startswith("/device:")
         if not (is_device or plane.name.startswith("/host:CPU")):
             continue
+        streams: dict[str, list] = {}  # this device's stream lines (not XLA's per-module/per-op lines)
         for line in plane.lines:
             events = [e for e in line.events if not e.name.startswith("$")]
             if not events:
@@ -73,9 +105,13 @@ def summarise(data, calls: int, top: int = TOP) -> dict:
             key = f"{plane.name} {line.name}"
             if is_device:
                 device[key] = _device_line(events, calls, top)
+                if "Stream" in line.name:
+                    streams[key] = events
             else:
                 host[key] = {"events_per_call": round(len(events) / calls, 2), "top": _table(events, calls, top)}
-    return {"calls": calls, "gap_us": GAP_US, "device": device, "host": host}
+        if streams:
+            device_total[plane.name] = _device_total(streams, calls)
+    return {"calls": calls, "gap_us": GAP_US, "device": device, "device_total": device_total, "host": host}
 
 
 def profile_calls(call: Callable[[], Any], calls: int = 3, top: int = TOP) -> dict:
@@ -100,20 +136,24 @@ def profile_calls(call: Callable[[], Any], calls: int = 3, top: int = TOP) -> di
 
 
 def describe(summary: dict, kernels: int = 3) -> list[str]:
-    """A few printed lines of ``summarise``'s result: the busiest device stream (busy time of
-    its span, events, gaps and the largest kernels), or on a device-less trace (CPU) the
-    busiest host thread's largest events."""
+    """A few printed lines of ``summarise``'s result: each device's streams together (busy time
+    of their span), then the busiest device stream (busy time of its span, events, gaps and the
+    largest kernels), or on a device-less trace (CPU) the busiest host thread's largest events.
+    Summaries written before ``device_total`` existed print without it."""
     if "unavailable" in summary:
         return [summary["unavailable"]]
+    lines = [f"{name}, its {d['streams']} streams together: busy {d['busy_us_per_call']:.0f} of "
+             f"{d['span_us_per_call']:.0f} µs per call (idle {d['idle_us_per_call']:.0f} µs)"
+             for name, d in summary.get("device_total", {}).items()]
     if summary["device"]:
         # A GPU's streams ("Stream #…") hold its kernels; its "XLA Modules"/"XLA Ops" lines
         # span the same time per program or per HLO op, so a stream is preferred.
         streams = {k: v for k, v in summary["device"].items() if "Stream" in k} or summary["device"]
         name, d = max(streams.items(), key=lambda kv: kv[1]["busy_us_per_call"])
         top = ", ".join(f"{k[:40]} {us:.0f} µs" for k, _, us in d["top"][:kernels])
-        return [f"{name}: busy {d['busy_us_per_call']:.0f} of {d['span_us_per_call']:.0f} µs per call, "
-                f"{d['events_per_call']:.0f} events, {d['gaps_per_call']:.0f} gaps > {summary['gap_us']:.0f} µs "
-                f"({d['gap_us_per_call']:.0f} µs)", f"  largest: {top}"]
+        return lines + [f"{name}: busy {d['busy_us_per_call']:.0f} of {d['span_us_per_call']:.0f} µs per call, "
+                        f"{d['events_per_call']:.0f} events, {d['gaps_per_call']:.0f} gaps > "
+                        f"{summary['gap_us']:.0f} µs ({d['gap_us_per_call']:.0f} µs)", f"  largest: {top}"]
     if summary["host"]:
         name, h = max(summary["host"].items(), key=lambda kv: kv[1]["events_per_call"])
         top = ", ".join(f"{k[:40]} {us:.0f} µs" for k, _, us in h["top"][:kernels])
