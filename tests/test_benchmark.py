@@ -512,6 +512,26 @@ def test_a_table_without_the_rollout_keeps_its_profiles():
     assert "profiles (per call" in table and "model window, batch 1" in table and "infer, one window" in table
 
 
+def test_a_gpu_profile_counts_the_streams_of_a_device_together():
+    """An H100 run of 2026-12-24 (committed under benchmarks/): ``infer``'s step, its CUDA graphs
+    in data-dependency order, ran its kernels on many streams at once, so its device was busy for
+    less than the streams' busy times added up, and the table prints the device's line first."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "gpu-nvidia-h100-80gb-hbm3-2026-12-24-infer-long-3.json"
+    res = json.loads(path.read_text())
+    summary = res["model"]["infer"]["profile"]
+    total = summary["device_total"]["/device:GPU:0"]
+    streams = [v for k, v in summary["device"].items() if "Stream" in k]
+    assert total["streams"] == len(streams) > 1
+    assert max(s["busy_us_per_call"] for s in streams) < total["busy_us_per_call"] < sum(
+        s["busy_us_per_call"] for s in streams)
+    assert total["busy_us_per_call"] + total["idle_us_per_call"] == pytest.approx(total["span_us_per_call"], abs=0.02)
+    table = timing.format_table(res)
+    block = table[table.index("infer, one window"):].splitlines()
+    assert block[1].strip().startswith(f"/device:GPU:0, its {len(streams)} streams together: busy")
+
+
 def test_batch1_variants_can_be_left_out(monkeypatch):
     """``--no-variants``: the batch-1 rollout is timed with the default program only — no config
     with a speed setting undone, no opt-in kernel — and the JSON and the table say so; without
