@@ -4,8 +4,10 @@ A few calls of an already compiled function are traced with JAX's profiler
 (``jax.profiler.start_trace``: XLA's own instrumentation, every kernel on each GPU stream and
 every thunk and runtime step on the host's threads) and the trace is summarised, not kept:
 
-- per device line (a GPU stream, or XLA's per-module and per-op lines): events, busy time and
-  span per call, the largest kernels, and the idle **gaps** longer than ``GAP_US`` between one
+- per device line (a GPU stream, or XLA's per-module and per-op lines): events, busy time (the
+  events' durations added up; some events of one GPU stream's line overlap: the H100's model
+  window 2.97–2.99 ms added up, 2.80–2.83 ms merged, benchmarks/NOTES.md) and span per call,
+  the largest kernels, and the idle **gaps** longer than ``GAP_US`` between one
   event and the next with the events either side — what the device waited for (the host
   enqueueing, a copy, a loop's trip to the host, a library call outside XLA's CUDA graphs);
 - per device, its streams together (``"device_total"``): the time any of its streams is busy
