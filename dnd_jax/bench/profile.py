@@ -65,6 +65,12 @@ def _device_line(events, calls: int, top: int) -> dict:
             "top": _table(events, calls, top), "largest_gaps": gaps[:top]}
 
 
+def _is_stream(line_name: str) -> bool:
+    """Whether a device line is a GPU stream (it holds the kernels); XLA's "XLA Modules" and
+    "XLA Ops" lines span the same time per program or per HLO op."""
+    return "Stream" in line_name
+
+
 def _union_ns(events) -> float:
     """Nanoseconds covered by at least one of the events (their intervals merged)."""
     covered, end = 0.0, None
@@ -107,7 +113,7 @@ def summarise(data, calls: int, top: int = TOP) -> dict:
             key = f"{plane.name} {line.name}"
             if is_device:
                 device[key] = _device_line(events, calls, top)
-                if "Stream" in line.name:
+                if _is_stream(line.name):
                     streams[key] = events
             else:
                 host[key] = {"events_per_call": round(len(events) / calls, 2), "top": _table(events, calls, top)}
@@ -148,9 +154,8 @@ def describe(summary: dict, kernels: int = 3) -> list[str]:
              f"{d['span_us_per_call']:.0f} µs per call (idle {d['idle_us_per_call']:.0f} µs)"
              for name, d in summary.get("device_total", {}).items()]
     if summary["device"]:
-        # A GPU's streams ("Stream #…") hold its kernels; its "XLA Modules"/"XLA Ops" lines
-        # span the same time per program or per HLO op, so a stream is preferred.
-        streams = {k: v for k, v in summary["device"].items() if "Stream" in k} or summary["device"]
+        # a stream is preferred to XLA's per-module and per-op lines (``_is_stream``)
+        streams = {k: v for k, v in summary["device"].items() if _is_stream(k)} or summary["device"]
         name, d = max(streams.items(), key=lambda kv: kv[1]["busy_us_per_call"])
         top = ", ".join(f"{k[:40]} {us:.0f} µs" for k, _, us in d["top"][:kernels])
         return lines + [f"{name}: busy {d['busy_us_per_call']:.0f} of {d['span_us_per_call']:.0f} µs per call, "
