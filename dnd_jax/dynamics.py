@@ -39,7 +39,7 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
   point at the reference point r: (x − r) × a for a hinge anchored at x, a for a slide), each
   body's spatial inertia about r ``I_r = [[I + m [c]ₓᵀ[c]ₓ, m [c]ₓ], [−m [c]ₓ, m 1]]`` (c the COM
   relative to r) and the composite inertia of a subtree ``I^c_b = Σ_{d ∈ subtree(b)} I_r,d``
-  (one product with the static descendant matrix),
+  (``kinematic_tree.subtree_sum``),
   ``M_kl = s_kᵀ I^c_{b(l)} s_l`` where k's body is l's or an ancestor of it, its transpose
   where l's is k's ancestor, and 0 between branches (Featherstone 2008, ch. 6: M has the tree's
   sparsity). With Y_k = I^c_{b(k)} s_k, every entry is a 6-term dot product of two rows of the
@@ -56,9 +56,13 @@ Jacobians of ``dnd_jax.kinematic_tree`` (the model's numbers read from the body'
   ``s_k q̇_k`` over the dofs that move it, ``(ω_b, v_r,b)``, so ``v_b = v_r,b + ω_b × c_b``
   (``_body_velocities``); and a generalized force of per-body forces f_b at the COMs and torques
   n_b is ``(Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b)_k = s_k · Σ_{d ∈ subtree(b(k))} (n_d + c_d × f_d, f_d)``
-  (``generalized_force``) — per-body sums of (24, 6) against the static (24, 24) descendant
-  matrix, where J q̇ and Jᵀ f read the (24, 3, 75) Jacobians (≈ 15 % of a batched GPU step:
-  benchmarks/NOTES.md). The Jacobians are still fields, for callers that need them.
+  (``generalized_force``) — ancestor and subtree sums of (24, 6) rows over the tree, where J q̇
+  and Jᵀ f read the (24, 3, 75) Jacobians (≈ 15 % of a batched GPU step: benchmarks/NOTES.md).
+  The Jacobians are still fields, for callers that need them.
+* the sums over the tree are ``kinematic_tree.subtree_sum`` and ``ancestor_sum``: products
+  with the tree's static 0/1 masks, or, with ``kinematic_tree.SUMS = "written"`` (an opt-in),
+  written out as additions, together with the short sums over a body's dofs and a 6-vector
+  here (``_per_body``, ``_dot6``).
 
 Every spatial quantity here is taken about r = the root body's origin (``joints[0]``), not q's
 frame origin: any fixed point gives the same M, velocities and forces, but in the camera frame
@@ -293,8 +297,9 @@ def _com_about_root(pos: kt.Positions):
 def _per_body(x):
     """The dofs' rows summed over each body (the root's slides and hinges both the root's).
     (75, c) → (24, c)"""
-    _matvec_structure()  # raises unless the dofs are laid out as this reshape assumes
-    nodes = x.reshape(C.N_JOINTS + 1, 3, -1).sum(1)  # the slides, then each body's three hinges
+    _dof_bodies()  # raises unless the dofs are laid out as this reshape assumes
+    t = x.reshape(C.N_JOINTS + 1, 3, -1)  # the slides, then each body's three hinges
+    nodes = t[:, 0] + t[:, 1] + t[:, 2] if kt.SUMS == "written" else t.sum(1)  # kinematic_tree.SUMS
     return jnp.concatenate([nodes[:1] + nodes[1:2], nodes[2:]])
 
 
@@ -303,8 +308,7 @@ def _body_velocities(s_axes, com, qd):
     its ancestors), as its COM's linear velocity and its angular velocity: = J q̇ and J_r q̇
     without the Jacobians.  s_axes (75, 6) about r, com (24, 3) relative to r, qd (75,)
     → (24, 3), (24, 3)"""
-    desc = _crb_structure()[0]  # desc.T[b, a]: a is b or an ancestor of b
-    V = jnp.asarray(desc.T, s_axes.dtype) @ _per_body(s_axes * qd[:, None])  # (24, 6)
+    V = kt.ancestor_sum(_per_body(s_axes * qd[:, None]))  # (24, 6)
     w = V[:, :3]
     return V[:, 3:] + cross3(w, com), w
 
@@ -313,13 +317,14 @@ def _generalized_force(s_axes, com, force, torque):
     """``Σ_b J_bᵀ f_b + J_{r,b}ᵀ n_b`` for forces f_b at the COMs and torques n_b, without the
     Jacobians (module docstring): each dof's axis against the subtree sum of the wrenches about
     r.  s_axes (75, 6) about r, com (24, 3) relative to r, force, torque (24, 3, *c) → (75, *c)"""
-    desc, _, _ = _crb_structure()
-    _, dof_body = _matvec_structure()
+    dof_body = _dof_bodies()
     tail = force.shape[2:]
     f, n = force.reshape(force.shape[:2] + (-1,)), torque.reshape(torque.shape[:2] + (-1,))
     wrench = jnp.concatenate([n + cross3(com[:, :, None], f, axis=1), f], 1)  # (24, 6, c)
-    sub = jnp.einsum("bd,dic->bic", jnp.asarray(desc, s_axes.dtype), wrench)
-    return jnp.einsum("ki,kic->kc", s_axes, sub[dof_body]).reshape((-1,) + tail)
+    sub = kt.subtree_sum(wrench)[dof_body]  # (75, 6, c)
+    if kt.SUMS == "written":
+        return _dot6(s_axes[:, None, :], jnp.moveaxis(sub, 1, -1)).reshape((-1,) + tail)
+    return jnp.einsum("ki,kic->kc", s_axes, sub).reshape((-1,) + tail)
 
 
 @physics
@@ -342,14 +347,14 @@ def generalized_force(Qs: "Quantities", force, torque=None):
 @functools.lru_cache(maxsize=None)
 def _crb_structure():
     """Static index sets of the composite-rigid-body form (module docstring), from the fixed tree:
-    ``desc`` (24, 24) d ∈ subtree(b) as ``desc[b, d]``; ``direct`` (75, 75) the entries formed as
+    ``direct`` (75, 75) the entries formed as
     s_k · Y_l — where k's body is l's or an ancestor of it (``upper``), but for the strict lower
     triangle of each body's own block — and the others of the tree's pattern as Y_k · s_l
     (``mirror``): the same products as their transposed entry's, so M is exactly symmetric."""
     tree = kt.structure()
     upper = tree.carries[tree.dof_body, :].T
     direct = upper & ~(upper.T & np.tri(C.NQ, k=-1, dtype=bool))
-    return kt.ancestors(tree.parent).T, direct, upper.T & ~direct
+    return direct, upper.T & ~direct
 
 
 def _dot6(a, b):
@@ -368,14 +373,15 @@ def _crb_axes(body: Body, pos: kt.Positions):
     m = body.model
     dt = m.body_mass.dtype
     mass = m.body_mass[np.asarray(body.body_id, np.int32)].astype(dt)
-    desc = _crb_structure()[0]
     tree = kt.structure()
     cx = skew(_com_about_root(pos))  # (24, 3, 3) [c]ₓ, c relative to r
     mc = mass[:, None, None] * cx
     I_r = jnp.concatenate([jnp.concatenate([pos.inertia + matmul3(jnp.swapaxes(cx, -1, -2), mc), mc], -1),
                            jnp.concatenate([-mc, mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
-    I_c = jnp.einsum("bd,dij->bij", jnp.asarray(desc, dt), I_r)  # (24, 6, 6) composite inertias
+    I_c = kt.subtree_sum(I_r)  # (24, 6, 6) composite inertias
     s_axes = _spatial_axes(pos.frames)  # (75, 6)
+    if kt.SUMS == "written":  # Y_l = I^c_{b(l)} s_l
+        return s_axes, _dot6(I_c[tree.dof_body], s_axes[:, None, :]), mass
     return s_axes, jnp.einsum("lij,lj->li", I_c[tree.dof_body], s_axes), mass
 
 
@@ -393,21 +399,20 @@ def _mass_matrix(body: Body, pos: kt.Positions):
     triangles from the same products, so M is exactly symmetric (``linalg.spd_solve``'s
     ``symmetric``)."""
     s_axes, Y, mass = _crb_axes(body, pos)
-    _, direct, mirror = _crb_structure()
+    direct, mirror = _crb_structure()
     M = jnp.where(direct, _dot6(s_axes[:, None, :], Y[None, :, :]),
                   jnp.where(mirror, _dot6(Y[:, None, :], s_axes[None, :, :]), 0.0))
     return mass, M + jnp.diag(_armature(body)), s_axes, Y
 
 
 @functools.lru_cache(maxsize=None)
-def _matvec_structure():
-    """Static parts of ``mass_matvec``: the (48, 24) stack of ``desc`` (d ∈ subtree(b)) over the
-    strict-ancestor matrix (a an ancestor of b, not b), and each dof's body."""
-    desc = _crb_structure()[0]  # desc.T[b, a]: a is b or an ancestor of b
+def _dof_bodies():
+    """Each paper dof's SMPL body (the root's slides, then three hinges per body, in body order:
+    checked, as ``_per_body``'s reshape assumes it).  → (75,) int"""
     dof_body = np.asarray(kt.structure().dof_body)
-    if not np.array_equal(dof_body, np.concatenate([[0, 0, 0], np.repeat(np.arange(desc.shape[0]), 3)])):
+    if not np.array_equal(dof_body, np.concatenate([[0, 0, 0], np.repeat(np.arange(C.N_JOINTS), 3)])):
         raise RuntimeError("kinematic tree: expected the root's slides, then three hinges per body, in body order")
-    return np.concatenate([desc, desc.T & ~np.eye(desc.shape[0], dtype=bool)]), dof_body
+    return dof_body
 
 
 @physics
@@ -417,17 +422,23 @@ def mass_matvec(body: Body, Qs: "Quantities", v):
 
     By ``_mass_matrix``'s rule, (M v)_k = s_k · Σ_{b(l) ∈ subtree(b(k))} Y_l v_l + Y_k · Σ_{b(l) a
     strict ancestor of b(k)} s_l v_l (+ armature): per-body sums of Y v and s v (every body has
-    three dofs, the root six), the subtree and strict-ancestor sums of those in one (48, 24) ×
-    (24, 12) product, each dof's body's row back — ≈ 16 k multiply-adds, and nothing of M's size
-    read (M v read all of M: 369 MB per step at 16 384 windows)."""
+    three dofs, the root six), the subtree sums of the first and the strict-ancestor sums of the
+    second (one (48, 24) × (24, 12) product with the two masks stacked, or written out:
+    ``kinematic_tree.SUMS``), each dof's body's row back — ≈ 14 k multiply-adds, and nothing of
+    M's size read (M v read all of M: 369 MB per step at 16 384 windows)."""
     check_state("v", v)
     if Qs.crb_s is None:
         return Qs.M @ v
-    stack, dof_body = _matvec_structure()
+    dof_body = _dof_bodies()
     s, Y = Qs.crb_s, Qs.crb_y
-    nb = stack.shape[1]
-    R = jnp.asarray(stack, s.dtype) @ jnp.concatenate([_per_body(Y * v[:, None]), _per_body(s * v[:, None])], -1)
-    below, above = R[:nb, :6][dof_body], R[nb:, 6:][dof_body]  # (75, 6) each
+    Yv, sv = _per_body(Y * v[:, None]), _per_body(s * v[:, None])  # (24, 6) each
+    if kt.SUMS == "written":
+        below, above = kt.subtree_sum(Yv), kt.ancestor_sum(sv, strict=True)
+    else:  # both sums in one product: the subtree mask stacked over the strict-ancestor one
+        masks = kt._tree_masks()
+        R = jnp.asarray(np.concatenate([masks["subtree"], masks["strict"]]), s.dtype) @ jnp.concatenate([Yv, sv], -1)
+        below, above = R[:C.N_JOINTS, :6], R[C.N_JOINTS:, 6:]
+    below, above = below[dof_body], above[dof_body]  # (75, 6) each
     return _dot6(s, below) + _dot6(Y, above) + _armature(body) * v
 
 

@@ -24,6 +24,9 @@ hundred ops:
   ``a_k × (p − x_k)`` (linear) and ``a_k`` (angular); a slide by its axis. The world axes of a
   body's hinges are ``R_p e_z``, ``R_p Rz(γ) e_y`` and ``R_p Rz(γ) Ry(β) e_x = R e_x``
   (R_p the parent's orientation, R the body's).
+* **Sums over the tree** (``subtree_sum``, ``ancestor_sum``, for ``dnd_jax.dynamics``' composite
+  inertias, velocities and generalized forces): products with the tree's static 0/1 masks, or
+  written out as additions (``SUMS``, an opt-in).
 
 Checked against MuJoCo C (1e-10, float64) and MJX (``dynamics.quantities_mjx``) in
 tests/test_dynamics.py. One body and one state in the paper's q layout; callers ``vmap``.
@@ -203,3 +206,88 @@ def positions(body: Body, q) -> Positions:
     inertia = matmul3(r_inertial * m.body_inertia[bid].astype(dt)[:, None, :], jnp.swapaxes(r_inertial, -1, -2))
     return Positions(frames=fr, com=com, site_pos=site, jac_com=jacp[:N], jacr_com=jacr[:N],
                      jac_site=jacp[N:], inertia=inertia)
+
+
+
+# How the step's short fixed sums are formed: the tree's (``subtree_sum``, ``ancestor_sum``) and,
+# in ``dnd_jax.dynamics``, those over a body's three dofs and over a 6-vector (``sum_rows``,
+# ``dot6``). "products": as products with static 0/1 masks, reductions and einsums (XLA's dots);
+# "written": written out as broadcast multiply-adds and additions, which XLA fuses with their
+# neighbours, where on a GPU each product or reduction is a kernel of its own that also ends
+# the fusions on either side of it. "written" is an opt-in, the benchmark's window opt-in
+# ``sums_written``, until a GPU run decides: on the 2-core CPU it made the batch-1 rollout
+# ×1.09–1.10 slower and 64 windows ×1.11 (benchmarks/NOTES.md).
+SUMS = "products"
+SUMS_CHOICES = ("products", "written")
+
+
+def _check_sums():
+    if SUMS not in SUMS_CHOICES:
+        raise ValueError(f"kinematic_tree.SUMS: expected one of {SUMS_CHOICES}, got {SUMS!r}")
+    return SUMS == "written"
+
+
+def _masked_rows(x, mask):
+    """``out[b] = Σ_d mask[b, d] x[d]`` for a static 0/1 ``mask`` (24, 24), written out as
+    Σ_d (column d of the mask) ⊙ x[d]: broadcast multiply-adds of whole arrays, no matrix
+    product, reduction or concatenation."""
+    out = None
+    for d in range(N):
+        col = mask[:, d]
+        if not col.any():
+            continue
+        term = jnp.asarray(col.reshape((N,) + (1,) * (jnp.ndim(x) - 1)), x.dtype) * x[d][None]
+        out = term if out is None else out + term
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _tree_masks():
+    """The static 0/1 (24, 24) masks of the tree sums: ``"subtree"`` [b, d] d ∈ subtree(b),
+    ``"ancestor"`` [b, a] a is b or an ancestor of b, ``"strict"`` the ancestors without b."""
+    anc = ancestors(structure().parent)
+    return {"subtree": anc.T, "ancestor": anc, "strict": anc & ~np.eye(N, dtype=bool)}
+
+
+def _mask_product(x, which: str):
+    mask = jnp.asarray(_tree_masks()[which], x.dtype)
+    return jnp.tensordot(mask, x, axes=1, precision=jax.lax.Precision.HIGHEST)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _written_tree_sum(x, which: str):
+    """``_masked_rows`` with the product as its derivative: the transpose of the broadcasts
+    would be one reduction per row in reverse mode (on the 2-core CPU the training step then
+    compiled in 63.5 against 49.9 s and ran 695 against 368 ms, benchmarks/NOTES.md), where the
+    product's transpose is one product."""
+    return _masked_rows(x, _tree_masks()[which])
+
+
+@_written_tree_sum.defjvp
+def _written_tree_sum_jvp(which, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _written_tree_sum(x, which), _mask_product(dx, which)
+
+
+def _tree_sum(x, which: str):
+    _check_bodies("x", x)
+    return _written_tree_sum(x, which) if _check_sums() else _mask_product(x, which)
+
+
+def subtree_sum(x):
+    """``out[b] = Σ_{d ∈ subtree(b)} x[d]`` (b itself and its descendants; the composite
+    inertias, the bias's and every generalized force's per-body sums): the product with the
+    static descendant mask, or written out (``SUMS``).  x (24, ...) → (24, ...)"""
+    return _tree_sum(x, "subtree")
+
+
+def ancestor_sum(x, strict: bool = False):
+    """``out[b] = Σ_a x[a]`` over b's ancestors and b itself (``strict``: the ancestors only, 0
+    for the root; the bodies' velocities, ``mass_matvec``), as ``subtree_sum`` forms it.
+    x (24, ...) → (24, ...)"""
+    return _tree_sum(x, "strict" if strict else "ancestor")
+
+
+def _check_bodies(name, x):
+    if jnp.ndim(x) < 1 or jnp.shape(x)[0] != N:
+        raise ValueError(f"{name}: expected one row per body, shape ({N}, ...), got {jnp.shape(x)}")

@@ -346,6 +346,27 @@ def test_dof_mask_is_mujoco_c_chain(template, samples):
         np.testing.assert_array_equal(mask[b], moved, err_msg=f"body {b}")
 
 
+@pytest.mark.parametrize("sums", ["products", "written"])
+def test_tree_sums_match_mujoco_c(template, monkeypatch, sums):
+    """``kinematic_tree.subtree_sum`` of the body masses is MuJoCo C's ``body_subtreemass``, and
+    ``ancestor_sum`` of the bodies' offsets is their positions ``xpos`` at qpos = 0 (identity
+    body_quat and hinges at 0: every rotation is the identity, so a body's position is the sum
+    of its own and its ancestors' offsets); ``strict`` leaves the body's own offset out."""
+    from dnd_jax import kinematic_tree as kt
+    monkeypatch.setattr(kt, "SUMS", sums)
+    m = template.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    bid = np.asarray(template.body_id)
+    np.testing.assert_allclose(kt.subtree_sum(jnp.asarray(m.body_mass[bid])), m.body_subtreemass[bid], rtol=1e-6)
+    offsets = jnp.asarray(m.body_pos[bid])
+    np.testing.assert_allclose(kt.ancestor_sum(offsets), d.xpos[bid], atol=1e-6)
+    parent_pos = np.concatenate([np.zeros((1, 3)), d.xpos[bid][np.asarray(C.PARENTS[1:])]])
+    np.testing.assert_allclose(kt.ancestor_sum(offsets, strict=True), parent_pos, atol=1e-6)
+    with pytest.raises(ValueError, match="x: expected one row per body"):
+        kt.subtree_sum(jnp.zeros((23, 3)))
+
+
 def test_dof_mask_rejects_child_before_parent():
     from types import SimpleNamespace
     bad = SimpleNamespace(body_parentid=np.array([0, 2, 0]), dof_bodyid=np.array([1, 2]))
@@ -466,6 +487,54 @@ def test_mass_matvec_matches_mujoco_c(samples, reference):
     for k in range(N_SAMPLES):
         want = reference[k]["M"] @ v[k]
         np.testing.assert_allclose(got[k], want, rtol=0, atol=1e-10 * np.abs(want).max(), err_msg=f"sample {k}")
+
+
+def _written(fn):
+    """``fn`` traced with ``kinematic_tree.SUMS = "written"`` (the opt-in: the step's fixed sums
+    written out as additions)."""
+    from dnd_jax import kinematic_tree as kt
+
+    def traced(*args):
+        before, kt.SUMS = kt.SUMS, "written"
+        try:
+            return fn(*args)
+        finally:
+            kt.SUMS = before
+    return traced
+
+
+@pytest.mark.parametrize("field", ("M", "bias", "bias_g", "com_vel", "body_omega"))
+def test_written_sums_match_mujoco_c_float64(samples, reference, field, written64):
+    """The opt-in's quantities (every sum over the tree, a body's dofs and a 6-vector written
+    out) = MuJoCo C, as the default's: M, the bias with gravity off and on, the velocities."""
+    _assert_f64(written64[field], _stack(reference, field), field, atol=ATOL_QUANTITIES)
+
+
+@pytest.fixture(scope="module")
+def written64(samples, reference):
+    return _run_batch(_written(_quantities), samples, reference, jnp.float64)
+
+
+def test_written_sums_mass_matvec_and_its_derivatives(samples, reference):
+    """The opt-in's ``mass_matvec`` = MuJoCo C's M v, and its derivatives (forward: the tree
+    sums' product rule; reverse: its transpose) = those of the default's, to float64 rounding."""
+    from dnd_jax import kinematic_tree as kt
+
+    betas, q, qd = samples
+    v = np.random.default_rng(5).normal(size=q.shape)
+    b0 = body.load(betas[0], dtype=jnp.float64)
+    mv = lambda q, v: dynamics.mass_matvec(b0, dynamics.quantities(b0, q, qd[0]), v)  # noqa: E731
+    args = (jnp.asarray(q[0]), jnp.asarray(v[0]))
+    got = jax.jit(_written(mv))(*args)
+    want = reference[0]["M"] @ v[0]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    loss = lambda q, v: jnp.sum(jnp.sin(mv(q, v)))  # noqa: E731
+    assert kt.SUMS == "products"
+    for d in (jax.grad(loss, argnums=(0, 1)), lambda q, v: jax.jvp(mv, (q, v), (jnp.ones_like(q), v))[1]):
+        ref = jax.jit(d)(*args)
+        new = jax.jit(_written(d))(*args)
+        for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(ref)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(jnp.abs(b).max()))
 
 
 def test_body_velocities_match_mujoco_c(tree64, reference):

@@ -1169,6 +1169,8 @@ WINDOW_OPT_INS = {
     "horn_kabsch": ("dnd_jax.ik", "KABSCH_METHOD", "horn"),  # Kabsch by Horn's form (no cuSOLVER call)
     "ik_by_joint": ("dnd_jax.ik", "SOLVE_ORDER", "joints"),  # the IK one joint at a time (default: levels)
     "flax_gru": ("dnd_jax.nets.gru", "IMPL", "flax"),        # flax's GRU modules (default: gates fused)
+    # the step's fixed sums written out as additions, no products with the tree's masks
+    "sums_written": ("dnd_jax.kinematic_tree", "SUMS", "written"),
     # The rollout's scan in one trip on a GPU (default: 4 frames per trip); the CPU runs its own
     # unroll (1) either way, so there this is the default's program timed twice.
     "gpu_unroll_16": ("dnd_jax.rollout", "GPU_UNROLL", 16),
