@@ -299,7 +299,7 @@ def _per_body(x):
     (75, c) → (24, c)"""
     _dof_bodies()  # raises unless the dofs are laid out as this reshape assumes
     t = x.reshape(C.N_JOINTS + 1, 3, -1)  # the slides, then each body's three hinges
-    nodes = t[:, 0] + t[:, 1] + t[:, 2] if kt.SUMS == "written" else t.sum(1)  # kinematic_tree.SUMS
+    nodes = t[:, 0] + t[:, 1] + t[:, 2] if kt.sums_written() else t.sum(1)  # kinematic_tree.SUMS
     return jnp.concatenate([nodes[:1] + nodes[1:2], nodes[2:]])
 
 
@@ -322,7 +322,7 @@ def _generalized_force(s_axes, com, force, torque):
     f, n = force.reshape(force.shape[:2] + (-1,)), torque.reshape(torque.shape[:2] + (-1,))
     wrench = jnp.concatenate([n + cross3(com[:, :, None], f, axis=1), f], 1)  # (24, 6, c)
     sub = kt.subtree_sum(wrench)[dof_body]  # (75, 6, c)
-    if kt.SUMS == "written":
+    if kt.sums_written():
         return _dot6(s_axes[:, None, :], jnp.moveaxis(sub, 1, -1)).reshape((-1,) + tail)
     return jnp.einsum("ki,kic->kc", s_axes, sub).reshape((-1,) + tail)
 
@@ -380,7 +380,7 @@ def _crb_axes(body: Body, pos: kt.Positions):
                            jnp.concatenate([-mc, mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
     I_c = kt.subtree_sum(I_r)  # (24, 6, 6) composite inertias
     s_axes = _spatial_axes(pos.frames)  # (75, 6)
-    if kt.SUMS == "written":  # Y_l = I^c_{b(l)} s_l
+    if kt.sums_written():  # Y_l = I^c_{b(l)} s_l
         return s_axes, _dot6(I_c[tree.dof_body], s_axes[:, None, :]), mass
     return s_axes, jnp.einsum("lij,lj->li", I_c[tree.dof_body], s_axes), mass
 
@@ -432,7 +432,7 @@ def mass_matvec(body: Body, Qs: "Quantities", v):
     dof_body = _dof_bodies()
     s, Y = Qs.crb_s, Qs.crb_y
     Yv, sv = _per_body(Y * v[:, None]), _per_body(s * v[:, None])  # (24, 6) each
-    if kt.SUMS == "written":
+    if kt.sums_written():
         below, above = kt.subtree_sum(Yv), kt.ancestor_sum(sv, strict=True)
     else:  # both sums in one product: the subtree mask stacked over the strict-ancestor one
         masks = kt._tree_masks()

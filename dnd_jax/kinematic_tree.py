@@ -208,20 +208,21 @@ def positions(body: Body, q) -> Positions:
                      jac_site=jacp[N:], inertia=inertia)
 
 
-
 # How the step's short fixed sums are formed: the tree's (``subtree_sum``, ``ancestor_sum``) and,
-# in ``dnd_jax.dynamics``, those over a body's three dofs and over a 6-vector (``sum_rows``,
-# ``dot6``). "products": as products with static 0/1 masks, reductions and einsums (XLA's dots);
-# "written": written out as broadcast multiply-adds and additions, which XLA fuses with their
-# neighbours, where on a GPU each product or reduction is a kernel of its own that also ends
-# the fusions on either side of it. "written" is an opt-in, the benchmark's window opt-in
-# ``sums_written``, until a GPU run decides: on the 2-core CPU it made the batch-1 rollout
-# ×1.09–1.10 slower and 64 windows ×1.11 (benchmarks/NOTES.md).
+# in ``dnd_jax.dynamics``, those over a body's three dofs (``_per_body``) and over a 6-vector
+# (``Y = I^c s``, the generalized force's last contraction). "products": as products with
+# static 0/1 masks, reductions and einsums (XLA's dots); "written": written out as broadcast
+# multiply-adds and additions, which XLA fuses with their neighbours, where on a GPU each
+# product or reduction is a kernel of its own that also ends the fusions on either side of it.
+# "written" is an opt-in, the benchmark's window opt-in ``sums_written``, until a GPU run
+# decides: on the 2-core CPU it made the rollout ×1.03–1.13 slower (batch 1 with and without
+# the QP, 64 windows; benchmarks/NOTES.md).
 SUMS = "products"
 SUMS_CHOICES = ("products", "written")
 
 
-def _check_sums():
+def sums_written() -> bool:
+    """Whether ``SUMS`` is "written" (checked: an unknown value is an error, not "products")."""
     if SUMS not in SUMS_CHOICES:
         raise ValueError(f"kinematic_tree.SUMS: expected one of {SUMS_CHOICES}, got {SUMS!r}")
     return SUMS == "written"
@@ -271,7 +272,7 @@ def _written_tree_sum_jvp(which, primals, tangents):
 
 def _tree_sum(x, which: str):
     _check_bodies("x", x)
-    return _written_tree_sum(x, which) if _check_sums() else _mask_product(x, which)
+    return _written_tree_sum(x, which) if sums_written() else _mask_product(x, which)
 
 
 def subtree_sum(x):

@@ -367,6 +367,13 @@ def test_tree_sums_match_mujoco_c(template, monkeypatch, sums):
         kt.subtree_sum(jnp.zeros((23, 3)))
 
 
+def test_tree_sums_reject_an_unknown_form(monkeypatch):
+    from dnd_jax import kinematic_tree as kt
+    monkeypatch.setattr(kt, "SUMS", "rows")
+    with pytest.raises(ValueError, match="kinematic_tree.SUMS: expected one of"):
+        kt.subtree_sum(jnp.zeros((24, 3)))
+
+
 def test_dof_mask_rejects_child_before_parent():
     from types import SimpleNamespace
     bad = SimpleNamespace(body_parentid=np.array([0, 2, 0]), dof_bodyid=np.array([1, 2]))
