@@ -117,3 +117,49 @@ def test_a_trace_without_streams_has_no_device_total():
     """A CPU trace (host threads only) and a device plane without stream lines give none."""
     s = profile.summarise(_fake_trace({"XLA Ops": [("k", 0, 5)]}), calls=1)
     assert s["device_total"] == {} and "XLA Ops" in next(iter(s["device"]))
+
+
+def kernel_probe(a):
+    return jnp.sin(a @ a).sum(axis=0)
+
+
+def test_the_kernels_are_counted_by_the_hlo_op_they_ran():
+    """On this CPU XLA's runtime tags each kernel it runs with its HLO instruction and program:
+    every op the summary counts is an instruction of the compiled program, under the program's
+    module name, and each ran in every traced call."""
+    x = jnp.linspace(0.0, 1.0, 64 * 64).reshape(64, 64)
+    compiled = jax.jit(kernel_probe).lower(x).compile()
+    hlo = set(re.findall(r"^\s*(?:ROOT )?%?([\w.\-]+) = ", compiled.as_text(), re.M))
+    s = profile.profile_calls(lambda: jax.block_until_ready(compiled(x)), calls=3)
+    ours = [row for row in s["ops"]["top"] if "kernel_probe" in row[1]]
+    assert ours, f"no kernel tagged with the probe's program: {s['ops']['by_module']}"
+    assert {op for op, *_ in ours} <= hlo
+    assert all(n >= 1.0 for _, _, n, _ in ours), ours
+    assert s["ops"]["by_module"][ours[0][1]] >= len(ours)
+    assert any(line.startswith("kernels tagged with their HLO op") for line in profile.describe(s))
+
+
+def test_on_a_gpu_the_streams_kernels_are_counted_not_the_hosts_launches():
+    """Where a device's stream events carry HLO ops (a GPU), those are the kernels; the host's
+    tagged events (the thunks launching them) are not counted a second time. A trace of two
+    calls laid out by hand."""
+    us = 1000
+    ev = lambda n, a, d, op: SimpleNamespace(name=n, start_ns=a * us, duration_ns=d * us,  # noqa: E731
+                                             stats=[("hlo_op", op), ("hlo_module", "jit_step")] if op else [])
+    device = SimpleNamespace(name="/device:GPU:0", lines=[
+        SimpleNamespace(name="Stream #14(Compute)", events=[ev("loop_fusion", 0, 5, "fusion.1"), ev("gemm", 10, 5, "dot.2"),
+                                                             ev("loop_fusion", 100, 5, "fusion.1"), ev("gemm", 110, 5, "dot.2"),
+                                                             ev("memcpy", 120, 2, None)]),
+        SimpleNamespace(name="XLA Ops", events=[ev("fusion.1", 0, 5, "fusion.1")])])  # not a stream
+    host = SimpleNamespace(name="/host:CPU", lines=[
+        SimpleNamespace(name="thread", events=[ev("ThunkExecute", 0, 3, "fusion.1")])])
+    s = profile.summarise(SimpleNamespace(planes=[device, host]), calls=2)
+    assert s["ops"]["events_per_call"] == 2 and s["ops"]["by_module"] == {"jit_step": 2}
+    assert sorted(row[0] for row in s["ops"]["top"]) == ["dot.2", "fusion.1"]
+    assert all(row[2] == 1 for row in s["ops"]["top"])
+    only_host = profile.summarise(SimpleNamespace(planes=[host]), calls=1)  # a CPU: the host's are the kernels
+    assert only_host["ops"]["events_per_call"] == 1
+    untagged = SimpleNamespace(name="/device:GPU:0", lines=[SimpleNamespace(name="Stream #14(Compute)",
+                                                                            events=[ev("k", 0, 5, None)])])
+    s = profile.summarise(SimpleNamespace(planes=[untagged, host]), calls=1)  # a GPU whose kernels come untagged
+    assert s["ops"]["events_per_call"] == 0 and s["ops"]["by_module"] == {}

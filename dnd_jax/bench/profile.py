@@ -17,7 +17,11 @@ every thunk and runtime step on the host's threads) and the trace is summarised,
   no one stream says whether the device or the host that feeds it is the bottleneck; this does;
 - per host thread: the largest events (on a CPU these are the kernels themselves; on a GPU,
   the runtime's launches, copies and waits). Python frames (``$file.py:N name``, the profiler's
-  Python tracer) are left out: the benchmark's own harness would top every list.
+  Python tracer) are left out: the benchmark's own harness would top every list;
+- the kernels by the HLO instruction XLA's runtime tagged them with (``"ops"``; a GPU's stream
+  events, or on a CPU the host's): how many run per call in each compiled program, and the
+  ``OPS_TOP`` most frequent instructions — the list a change that fuses kernels is checked
+  against (each fusion's source lines are in the program's optimized HLO, ``as_text()``).
 
 Every figure is per call (totals over ``calls`` divided by it). A summary and not the trace: a
 trace of three windows is megabytes, and the benchmark's JSON must travel back from a GPU
@@ -36,6 +40,7 @@ import jax
 
 GAP_US = 20.0  # an idle stretch of a device line longer than this is listed as a gap
 TOP = 15       # events listed per line (the largest by total time)
+OPS_TOP = 40   # HLO ops listed in "ops" (the most frequent): the kernels a fusion change must remove
 
 
 def _table(events, calls: int, top: int) -> list:
@@ -95,12 +100,38 @@ def _device_total(streams: dict, calls: int) -> dict:
             "span_us_per_call": round(span / calls, 2), "idle_us_per_call": round((span - busy) / calls, 2)}
 
 
+def _hlo_op(e) -> tuple[str, str] | None:
+    """(module, op) of an event XLA's runtime tagged with the HLO instruction it ran, else None."""
+    stats = dict(getattr(e, "stats", None) or ())
+    op = stats.get("hlo_op")
+    return None if op is None else (str(stats.get("hlo_module", "?")), str(op))
+
+
+def _ops(events, calls: int, top: int) -> dict:
+    """Events tagged with an HLO op (``_hlo_op``) → their count per call, per module, and the
+    ``top`` most frequent (module, op) with count and µs per call."""
+    counts: dict[tuple, list] = {}
+    for e in events:
+        v = counts.setdefault(_hlo_op(e), [0, 0.0])
+        v[0] += 1
+        v[1] += e.duration_ns / 1e3
+    by_module: dict[str, float] = {}
+    for (module, _), (n, _) in counts.items():
+        by_module[module] = by_module.get(module, 0) + n
+    rows = sorted(counts.items(), key=lambda kv: (-kv[1][0], -kv[1][1]))[:top]
+    return {"events_per_call": round(sum(n for n, _ in counts.values()) / calls, 2),
+            "by_module": {m: round(n / calls, 2) for m, n in sorted(by_module.items(), key=lambda kv: -kv[1])},
+            "top": [[op[:100], module[:60], round(n / calls, 2), round(us / calls, 2)]
+                    for (module, op), (n, us) in rows]}
+
+
 def summarise(data, calls: int, top: int = TOP) -> dict:
     """A ``jax.profiler.ProfileData`` of ``calls`` calls → {"device": {line: …}, "device_total":
     {device: …} (where its lines are streams), "host": {line: …}}."""
     device: dict[str, Any] = {}
     device_total: dict[str, Any] = {}
     host: dict[str, Any] = {}
+    tagged = {"device": [], "host": []}  # events tagged with their HLO op (``_ops``)
     for plane in data.planes:
         is_device = plane.name.startswith("/device:")
         if not (is_device or plane.name.startswith("/host:CPU")):
@@ -111,6 +142,8 @@ def summarise(data, calls: int, top: int = TOP) -> dict:
             if not events:
                 continue
             key = f"{plane.name} {line.name}"
+            if not is_device or _is_stream(line.name):
+                tagged["device" if is_device else "host"] += [e for e in events if _hlo_op(e)]
             if is_device:
                 device[key] = _device_line(events, calls, top)
                 if _is_stream(line.name):
@@ -119,7 +152,12 @@ def summarise(data, calls: int, top: int = TOP) -> dict:
                 host[key] = {"events_per_call": round(len(events) / calls, 2), "top": _table(events, calls, top)}
         if streams:
             device_total[plane.name] = _device_total(streams, calls)
-    return {"calls": calls, "gap_us": GAP_US, "device": device, "device_total": device_total, "host": host}
+    # The kernels by HLO op: on a trace with device streams (a GPU) their tagged events (the
+    # host's tagged events there are the launches); else (a CPU, whose kernels run on the host's
+    # threads) the host's.
+    ops = _ops(tagged["device"] if device_total else tagged["host"], calls, OPS_TOP)
+    return {"calls": calls, "gap_us": GAP_US, "device": device, "device_total": device_total, "host": host,
+            "ops": ops}
 
 
 def profile_calls(call: Callable[[], Any], calls: int = 3, top: int = TOP) -> dict:
@@ -146,13 +184,18 @@ def profile_calls(call: Callable[[], Any], calls: int = 3, top: int = TOP) -> di
 def describe(summary: dict, kernels: int = 3) -> list[str]:
     """A few printed lines of ``summarise``'s result: each device's streams together (busy time
     of their span), then the busiest device stream (busy time of its span, events, gaps and the
-    largest kernels), or on a device-less trace (CPU) the busiest host thread's largest events.
-    Summaries written before ``device_total`` existed print without it."""
+    largest kernels), or on a device-less trace (CPU) the busiest host thread's largest events;
+    after the device's line, the count of kernels tagged with their HLO op per call, by program.
+    Summaries written before ``device_total`` or ``ops`` existed print without them."""
     if "unavailable" in summary:
         return [summary["unavailable"]]
     lines = [f"{name}, its {d['streams']} streams together: busy {d['busy_us_per_call']:.0f} of "
              f"{d['span_us_per_call']:.0f} µs per call (idle {d['idle_us_per_call']:.0f} µs)"
              for name, d in summary.get("device_total", {}).items()]
+    ops = summary.get("ops")
+    if ops and ops["events_per_call"]:
+        modules = ", ".join(f"{m[:40]} {n:.0f}" for m, n in list(ops["by_module"].items())[:3])
+        lines.append(f"kernels tagged with their HLO op: {ops['events_per_call']:.0f} per call ({modules})")
     if summary["device"]:
         # a stream is preferred to XLA's per-module and per-op lines (``_is_stream``)
         streams = {k: v for k, v in summary["device"].items() if _is_stream(k)} or summary["device"]
@@ -164,5 +207,5 @@ def describe(summary: dict, kernels: int = 3) -> list[str]:
     if summary["host"]:
         name, h = max(summary["host"].items(), key=lambda kv: kv[1]["events_per_call"])
         top = ", ".join(f"{k[:40]} {us:.0f} µs" for k, _, us in h["top"][:kernels])
-        return [f"{name}: {h['events_per_call']:.0f} events per call; largest: {top}"]
+        return lines + [f"{name}: {h['events_per_call']:.0f} events per call; largest: {top}"]
     return ["the trace holds no events"]
