@@ -127,7 +127,7 @@ def _ops(events, calls: int, top: int) -> dict:
 
 def summarise(data, calls: int, top: int = TOP) -> dict:
     """A ``jax.profiler.ProfileData`` of ``calls`` calls → {"device": {line: …}, "device_total":
-    {device: …} (where its lines are streams), "host": {line: …}}."""
+    {device: …} (where its lines are streams), "host": {line: …}, "ops": the kernels by HLO op}."""
     device: dict[str, Any] = {}
     device_total: dict[str, Any] = {}
     host: dict[str, Any] = {}
@@ -185,7 +185,7 @@ def describe(summary: dict, kernels: int = 3) -> list[str]:
     """A few printed lines of ``summarise``'s result: each device's streams together (busy time
     of their span), then the busiest device stream (busy time of its span, events, gaps and the
     largest kernels), or on a device-less trace (CPU) the busiest host thread's largest events;
-    after the device's line, the count of kernels tagged with their HLO op per call, by program.
+    after the devices' totals, the count of kernels tagged with their HLO op per call, by program.
     Summaries written before ``device_total`` or ``ops`` existed print without them."""
     if "unavailable" in summary:
         return [summary["unavailable"]]
