@@ -435,7 +435,7 @@ def mass_matvec(body: Body, Qs: "Quantities", v):
     if kt.sums_written():
         below, above = kt.subtree_sum(Yv), kt.ancestor_sum(sv, strict=True)
     else:  # both sums in one product: the subtree mask stacked over the strict-ancestor one
-        masks = kt._tree_masks()
+        masks = kt.tree_masks()
         R = jnp.asarray(np.concatenate([masks["subtree"], masks["strict"]]), s.dtype) @ jnp.concatenate([Yv, sv], -1)
         below, above = R[:C.N_JOINTS, :6], R[C.N_JOINTS:, 6:]
     below, above = below[dof_body], above[dof_body]  # (75, 6) each

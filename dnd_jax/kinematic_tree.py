@@ -243,7 +243,7 @@ def _masked_rows(x, mask):
 
 
 @functools.lru_cache(maxsize=None)
-def _tree_masks():
+def tree_masks():
     """The static 0/1 (24, 24) masks of the tree sums: ``"subtree"`` [b, d] d ∈ subtree(b),
     ``"ancestor"`` [b, a] a is b or an ancestor of b, ``"strict"`` the ancestors without b."""
     anc = ancestors(structure().parent)
@@ -251,7 +251,7 @@ def _tree_masks():
 
 
 def _mask_product(x, which: str):
-    mask = jnp.asarray(_tree_masks()[which], x.dtype)
+    mask = jnp.asarray(tree_masks()[which], x.dtype)
     return jnp.tensordot(mask, x, axes=1, precision=jax.lax.Precision.HIGHEST)
 
 
@@ -261,7 +261,7 @@ def _written_tree_sum(x, which: str):
     would be one reduction per row in reverse mode (on the 2-core CPU the training step then
     compiled in 63.5 against 49.9 s and ran 695 against 368 ms, benchmarks/NOTES.md), where the
     product's transpose is one product."""
-    return _masked_rows(x, _tree_masks()[which])
+    return _masked_rows(x, tree_masks()[which])
 
 
 @_written_tree_sum.defjvp

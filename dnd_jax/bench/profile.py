@@ -107,12 +107,12 @@ def _hlo_op(e) -> tuple[str, str] | None:
     return None if op is None else (str(stats.get("hlo_module", "?")), str(op))
 
 
-def _ops(events, calls: int, top: int) -> dict:
-    """Events tagged with an HLO op (``_hlo_op``) → their count per call, per module, and the
-    ``top`` most frequent (module, op) with count and µs per call."""
+def _ops(tagged, calls: int, top: int) -> dict:
+    """[((module, op), event)] of the events tagged with an HLO op (``_hlo_op``) → their count
+    per call, per module, and the ``top`` most frequent (module, op) with count and µs per call."""
     counts: dict[tuple, list] = {}
-    for e in events:
-        v = counts.setdefault(_hlo_op(e), [0, 0.0])
+    for tag, e in tagged:
+        v = counts.setdefault(tag, [0, 0.0])
         v[0] += 1
         v[1] += e.duration_ns / 1e3
     by_module: dict[str, float] = {}
@@ -131,7 +131,7 @@ def summarise(data, calls: int, top: int = TOP) -> dict:
     device: dict[str, Any] = {}
     device_total: dict[str, Any] = {}
     host: dict[str, Any] = {}
-    tagged = {"device": [], "host": []}  # events tagged with their HLO op (``_ops``)
+    tagged = {"device": [], "host": []}  # ((module, op), event) of the events tagged (``_ops``)
     for plane in data.planes:
         is_device = plane.name.startswith("/device:")
         if not (is_device or plane.name.startswith("/host:CPU")):
@@ -142,11 +142,12 @@ def summarise(data, calls: int, top: int = TOP) -> dict:
             if not events:
                 continue
             key = f"{plane.name} {line.name}"
-            if not is_device or _is_stream(line.name):
-                tagged["device" if is_device else "host"] += [e for e in events if _hlo_op(e)]
+            stream = is_device and _is_stream(line.name)
+            if stream or not is_device:
+                tagged["device" if is_device else "host"] += [(t, e) for e in events if (t := _hlo_op(e))]
             if is_device:
                 device[key] = _device_line(events, calls, top)
-                if _is_stream(line.name):
+                if stream:
                     streams[key] = events
             else:
                 host[key] = {"events_per_call": round(len(events) / calls, 2), "top": _table(events, calls, top)}
